@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Installs precontrol with its test dependencies, then runs the whole test suite.
+# Extra arguments go to pytest (e.g. deploy/test.sh -k ppo).
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+"$root/deploy/install.sh"
+source "$root/deploy/env.sh"
+venv="${PRECONTROL_VENV:-$root/.venv}"
+export ROS_LOG_DIR="${ROS_LOG_DIR:-$(mktemp -d /tmp/precontrol-roslog.XXXXXX)}"
+export AMENT_PREFIX_PATH="$venv"
+cd "$root"
+# pytest exits 5 when it collects nothing: that is a failure here, as any non-zero code is.
+exec "$venv/bin/python" -m pytest "$@"

@@ -1,0 +1,7 @@
+"""Test-session environment: ROS 2 discovery stays on this machine, in a domain of its own."""
+import os
+import random
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 101)))
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
