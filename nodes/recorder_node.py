@@ -1,0 +1,231 @@
+"""The recorder: writes every topic of the ROS graph, as published, to a rosbag2-style MCAP bag.
+
+    python -m nodes.recorder_node --ros-args -p output_dir:=runs/x/bag \
+        -p "topics:=['/camera/image:sensor_msgs/msg/Image', '/joint_states']"
+
+Topics given with a type are subscribed before anything is discovered, so their first messages are kept;
+every other topic (and a listed topic without a type) is subscribed when graph polling finds a publisher.
+Subscriptions are raw (the CDR bytes go to the file untouched) and follow the publishers' offered QoS the
+way rosbag2 adapts it: reliable only if every publisher is, transient_local only if every publisher is
+(so latched data such as weights is recorded), re-subscribing when publishers change; messages seen twice
+across a re-subscription are dropped by (source timestamp, sequence number).
+Times: log_time = the DDS reception timestamp, publish_time = the publisher's source timestamp, both from
+the message info rclpy passes to a two-argument callback.
+SIGINT/SIGTERM close the bag (summary, metadata.yaml); after SIGKILL run `precontrol-bag recover`.
+"""
+import collections
+import importlib
+import time
+from dataclasses import dataclass, field, fields
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from bag import qos
+from bag.writer import BagWriter, Topic, WriterConfig
+
+
+@dataclass
+class RecorderConfig:
+    output_dir: str = "bag"
+    """The bag directory to create (must not exist or be empty); files are <dir name>_<i>.mcap."""
+    topics: list[str] = field(default_factory=list)
+    """Topics to subscribe up front, each '/name' or '/name:pkg/msg/Type' (quote the list on the command line)."""
+    all_topics: bool = True
+    """Also record every other topic graph polling discovers (hidden '_' topics excluded)."""
+    exclude: list[str] = field(default_factory=list)
+    """Topics never recorded."""
+    poll_period_s: float = 0.2
+    """How often the graph is polled for new topics and changed publishers."""
+    depth: int = 100
+    """Keep-last depth of every subscription: how many messages may queue before the recorder drops."""
+    chunk_size: int = WriterConfig.chunk_size
+    """See WriterConfig.chunk_size."""
+    max_chunk_age_s: float = WriterConfig.max_chunk_age_s
+    """See WriterConfig.max_chunk_age_s."""
+    max_file_bytes: int = 0
+    """See WriterConfig.max_file_bytes."""
+    max_file_duration_s: float = 0.0
+    """See WriterConfig.max_file_duration_s."""
+    progress_period_s: float = 5.0
+    """How often a progress line (messages, MB) is logged; 0: never."""
+
+
+PARAM_TYPES = {str: Parameter.Type.STRING, bool: Parameter.Type.BOOL, int: Parameter.Type.INTEGER,
+               float: Parameter.Type.DOUBLE, list[str]: Parameter.Type.STRING_ARRAY}
+
+
+def declare_config(node: Node, cls):
+    """A config dataclass filled from the node's parameters, each declared with the field's default."""
+    values = {}
+    for f in fields(cls):
+        default = f.default_factory() if callable(f.default_factory) else f.default
+        if f.type == list[str] and not default:
+            node.declare_parameter(f.name, Parameter.Type.STRING_ARRAY)
+            values[f.name] = list(node.get_parameter(f.name).value or [])
+        else:
+            values[f.name] = node.declare_parameter(f.name, default).value
+    return cls(**values)
+
+
+def message_class(type_name: str):
+    """The Python class of 'pkg/msg/Type' (needed for type support even on raw subscriptions)."""
+    pkg, kind, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
+def is_hidden(topic: str) -> bool:
+    return any(part.startswith("_") for part in topic.split("/"))
+
+
+def adapted_qos(offered: list[QoSProfile], depth: int) -> QoSProfile:
+    """The subscription QoS that matches every offering publisher, as rosbag2 adapts it."""
+    reliable = offered and all(p.reliability == ReliabilityPolicy.RELIABLE for p in offered)
+    latched = offered and all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offered)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+class TopicRecording:
+    """One recorded topic: its subscription, the QoS it was made with, and recent message ids for de-dup."""
+
+    def __init__(self, name: str, type_name: str):
+        self.name, self.type = name, type_name
+        self.subscription = None
+        self.qos = None
+        self.recent = collections.deque(maxlen=1000)
+        self.recent_set = set()
+
+    def seen(self, key) -> bool:
+        if key in self.recent_set:
+            return True
+        if len(self.recent) == self.recent.maxlen:
+            self.recent_set.discard(self.recent[0])
+        self.recent.append(key)
+        self.recent_set.add(key)
+        return False
+
+
+class RecorderNode(Node):
+    def __init__(self):
+        super().__init__("recorder")
+        self.config = declare_config(self, RecorderConfig)
+        c = self.config
+        self.writer = BagWriter(c.output_dir, WriterConfig(
+            chunk_size=c.chunk_size, max_chunk_age_s=c.max_chunk_age_s, max_file_bytes=c.max_file_bytes,
+            max_file_duration_s=c.max_file_duration_s))
+        self.recordings: dict[str, TopicRecording] = {}
+        self.unrecordable: set[str] = set()
+        self.write_errors = 0
+        self.bytes_received = 0
+        self._started = time.monotonic()
+        self._wanted_untyped = set()
+        for entry in c.topics:
+            name, _, type_name = entry.partition(":")
+            if type_name:
+                self._subscribe(name, type_name, QoSProfile(depth=c.depth))
+            else:
+                self._wanted_untyped.add(name)
+        self.create_timer(c.poll_period_s, self.poll_graph)
+        self.create_timer(min(0.5, c.max_chunk_age_s), self.writer.flush_stale)
+        if c.progress_period_s > 0:
+            self.create_timer(c.progress_period_s, self.log_progress)
+        self.poll_graph()
+        self.get_logger().info(f"recording to {self.writer.dir}")
+
+    def _subscribe(self, name: str, type_name: str, profile: QoSProfile):
+        rec = self.recordings.get(name)
+        if rec is None:
+            try:
+                msg_type = message_class(type_name)
+            except (ImportError, AttributeError, ValueError) as e:
+                if name not in self.unrecordable:
+                    self.get_logger().warning(f"cannot record {name} ({type_name}): {e}")
+                    self.unrecordable.add(name)
+                return
+            rec = self.recordings[name] = TopicRecording(name, type_name)
+            rec.msg_type = msg_type
+        elif rec.subscription is not None:
+            self.destroy_subscription(rec.subscription)
+        rec.qos = profile
+        rec.subscription = self.create_subscription(
+            rec.msg_type, name, lambda data, info, rec=rec: self.on_message(rec, data, info), profile, raw=True)
+
+    def poll_graph(self):
+        for name, types in self.get_topic_names_and_types():
+            if name in self.unrecordable or name in self.config.exclude:
+                continue
+            listed = name in self.recordings or name in self._wanted_untyped
+            if not listed and (not self.config.all_topics or is_hidden(name)):
+                continue
+            publishers = self.get_publishers_info_by_topic(name)
+            if not publishers:
+                continue
+            profile = adapted_qos([p.qos_profile for p in publishers], self.config.depth)
+            rec = self.recordings.get(name)
+            if rec is None or (rec.qos.reliability, rec.qos.durability) != (profile.reliability, profile.durability):
+                type_name = rec.type if rec else publishers[0].topic_type
+                self._subscribe(name, type_name, profile)
+
+    def _register(self, rec: TopicRecording):
+        publishers = self.get_publishers_info_by_topic(rec.name)
+        type_hash = str(publishers[0].topic_type_hash) if publishers else ""
+        offered = qos.dump([qos.profile_to_dict(p.qos_profile) for p in publishers])
+        self.writer.add_topic(Topic(rec.name, rec.type, offered, type_hash))
+
+    def on_message(self, rec: TopicRecording, data: bytes, info: dict):
+        send = info.get("source_timestamp") or 0
+        if rec.seen((send, info.get("publication_sequence_number"))):
+            return
+        receive = info.get("received_timestamp") or time.time_ns()
+        if rec.name not in self.writer.topics:
+            try:
+                self._register(rec)
+            except FileNotFoundError as e:
+                self.get_logger().warning(f"cannot record {rec.name}: no message definition ({e})")
+                self.unrecordable.add(rec.name)
+                self.destroy_subscription(rec.subscription)
+                del self.recordings[rec.name]
+                return
+        try:
+            self.writer.write(rec.name, data, receive, send or receive)
+        except (OSError, ValueError) as e:
+            self.write_errors += 1
+            self.get_logger().error(f"could not record a message on {rec.name}: {e}", throttle_duration_sec=5.0)
+            return
+        self.bytes_received += len(data)
+
+    def log_progress(self):
+        elapsed = time.monotonic() - self._started
+        self.get_logger().info(
+            f"{self.writer.message_count()} messages on {len(self.writer.topics)} topics, "
+            f"{self.bytes_received / 1e6:.1f} MB in {elapsed:.0f} s, {self.write_errors} errors")
+
+    def close(self):
+        self.writer.close()
+        self.get_logger().info(
+            f"closed {self.writer.dir}: {self.writer.message_count()} messages in {len(self.writer.files)} files")
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = RecorderNode()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.close()
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()
