@@ -1,6 +1,6 @@
 # num_steps consecutive steps of all the envs one actor drives, for the learner. Every array is float32,
 # flattened row-major with shape (num_steps, num_envs, ...) as noted. The actor swaps weights only between
-# chunks, so one policy version produced the whole chunk.
+# chunks, so one policy version produced the whole chunk. Time-step convention: learner/rollout.py.
 
 std_msgs/Header header       # stamp: when the chunk was completed
 string actor_id
@@ -8,12 +8,13 @@ uint64 policy_version        # the PolicyWeights version that acted
 uint64 first_sequence        # sequence of the EnvStep of the chunk's first step
 uint32 num_steps
 uint32 num_envs
-uint32 feature_dim           # embedding dim (pixels) or oracle state dim
-uint32 proprio_dim           # 0 when the policy sees no proprio
 uint32 action_dim
 
-float32[] features           # (num_steps, num_envs, feature_dim) observation the policy saw
-float32[] proprio            # (num_steps, num_envs, proprio_dim)
+# The policy observation by key (e.g. "state", or "embedding" and "proprio"): key i takes obs_dims[i]
+# consecutive columns of obs.
+string[] obs_keys
+uint32[] obs_dims
+float32[] obs                # (num_steps, num_envs, sum(obs_dims)) the observation each action was chosen on
 float32[] actions            # (num_steps, num_envs, action_dim)
 float32[] log_probs          # (num_steps, num_envs) of the actions under policy_version
 float32[] values             # (num_steps, num_envs) value estimates under policy_version
@@ -22,9 +23,8 @@ float32[] dones              # (num_steps, num_envs) 1 where the action ended th
 float32[] timeouts           # (num_steps, num_envs) 1 where that end was a truncation
 
 # The observation after the last step, for bootstrapping.
-float32[] last_features      # (num_envs, feature_dim)
-float32[] last_proprio       # (num_envs, proprio_dim)
-float32[] last_values        # (num_envs,)
+float32[] last_obs           # (num_envs, sum(obs_dims))
+float32[] last_values        # (num_envs,) its value under policy_version
 
 # Episodes that ended inside the chunk, one entry each.
 float32[] episode_returns
