@@ -1,0 +1,224 @@
+"""Frozen visual encoders for the policy: uint8 camera images in, CLS embeddings (before the final norm) out.
+
+load_encoder("default") is the MAE checkpoint shipped in learner/pretrained/; "random" is the same architecture
+with a fixed-seed random init (MVP's control baseline); a path loads an MVP checkpoint (.pth, key 'model') or a
+safetensors ViT state dict in the same timm layout.
+"""
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file
+
+from learner.vit import VIT_CONFIGS, ViTConfig, VisionTransformer
+
+DEFAULT_CONFIG = "vit_tiny_patch8_64"
+"""The CPU default (see learner/pretrained/manifest.json for the figures behind the choice)."""
+PRETRAINED_DIR = Path(__file__).parent / "pretrained"
+RANDOM_SEED = 0
+"""Seed of the "random" encoder, so that every run's random baseline is the same network."""
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+# Keys that MVP/MAE/timm checkpoints may carry besides the encoder: decoders and classification heads.
+IGNORED_PREFIXES = ("decoder_", "mask_token", "head.", "fc_norm.")
+
+
+def normalize(x: torch.Tensor) -> torch.Tensor:
+    """x: (N, 3, H, W) float in [0, 1] -> ImageNet-normalised (N, 3, H, W)."""
+    mean = torch.tensor(IMAGENET_MEAN, dtype=x.dtype, device=x.device)[:, None, None]
+    std = torch.tensor(IMAGENET_STD, dtype=x.dtype, device=x.device)[:, None, None]
+    return (x - mean) / std
+
+
+def center_crop_resize(x: torch.Tensor, size: int) -> torch.Tensor:
+    """x: (N, 3, H, W) float -> (N, 3, size, size): the centred square of side min(H, W), resized."""
+    h, w = x.shape[-2:]
+    side = min(h, w)
+    top, left = (h - side) // 2, (w - side) // 2
+    x = x[..., top : top + side, left : left + side]
+    if side != size:
+        x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+    return x
+
+
+def preprocess(images: np.ndarray | torch.Tensor, size: int) -> torch.Tensor:
+    """images: (N, H, W, 3) uint8 -> (N, 3, size, size) float32, centre-cropped, resized, ImageNet-normalised."""
+    images = torch.as_tensor(images)
+    if images.dtype != torch.uint8 or images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"expected images (N, H, W, 3) uint8, got {tuple(images.shape)} {images.dtype}")
+    x = images.permute(0, 3, 1, 2).float().div_(255.0)
+    return normalize(center_crop_resize(x, size))
+
+
+def default_dtype(device: torch.device) -> torch.dtype:
+    """bf16 where the hardware computes it natively (AMX / AVX-512-bf16 CPUs, bf16 GPUs), else fp32."""
+    if device.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float32
+    capability = torch.backends.cpu.get_cpu_capability()
+    native_bf16 = torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported()
+    return torch.bfloat16 if native_bf16 and capability.startswith("AVX512") else torch.float32
+
+
+class FrozenEncoder:
+    """A ViT in eval mode with frozen weights; encode() runs it under inference_mode.
+
+    precision: "auto" (bf16 where native, see default_dtype), "fp32" or "bf16".
+    """
+
+    def __init__(self, vit: VisionTransformer, precision: str = "auto", device: str | torch.device | None = None,
+                 max_batch: int = 64):
+        if precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
+        self.device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.dtype = {"auto": default_dtype(self.device), "fp32": torch.float32, "bf16": torch.bfloat16}[precision]
+        # The final norm is kept in fp32 before any cast: the policy trains its own copy from it.
+        self._final_norm = {k: v.detach().float().clone() for k, v in vit.norm.state_dict().items()}
+        self.vit = vit.to(device=self.device, dtype=self.dtype).eval().requires_grad_(False)
+        self.config: ViTConfig = vit.config
+        self.max_batch = max_batch
+
+    @property
+    def embed_dim(self) -> int:
+        return self.config.embed_dim
+
+    @property
+    def image_size(self) -> int:
+        return self.config.image_size
+
+    def final_norm_state(self) -> dict[str, torch.Tensor]:
+        """The final LayerNorm's {'weight': (D,), 'bias': (D,)} in fp32, for the policy's trainable copy."""
+        return {k: v.clone() for k, v in self._final_norm.items()}
+
+    def encode(self, images: np.ndarray | torch.Tensor) -> np.ndarray:
+        """images: (N, H, W, 3) uint8 -> (N, D) float32 CLS embeddings before the final norm."""
+        with torch.inference_mode():
+            x = preprocess(images, self.image_size)
+            out = [
+                self.vit(chunk.to(device=self.device, dtype=self.dtype)).float().cpu()
+                for chunk in x.split(self.max_batch)
+            ]
+        return torch.cat(out).numpy() if out else np.zeros((0, self.embed_dim), np.float32)
+
+
+def config_from_dict(d: dict) -> ViTConfig:
+    known = ViTConfig.__dataclass_fields__
+    unknown = set(d) - set(known)
+    if unknown:
+        raise ValueError(f"unknown ViT configuration fields {sorted(unknown)}; known: {sorted(known)}")
+    return ViTConfig(**d)
+
+
+def shapes_config(state: dict[str, torch.Tensor]) -> dict:
+    """What a timm-layout state dict's shapes say about its architecture (everything but the head count)."""
+    try:
+        embed_dim = state["cls_token"].shape[-1]
+        patch_size = state["patch_embed.proj.weight"].shape[-1]
+        grid = int(round((state["pos_embed"].shape[1] - 1) ** 0.5))
+        depth = 1 + max(int(k.split(".")[1]) for k in state if k.startswith("blocks."))
+        mlp_ratio = state["blocks.0.mlp.fc1.weight"].shape[0] / embed_dim
+    except (KeyError, ValueError) as e:
+        raise ValueError(f"not a timm-layout ViT state dict (missing {e}); keys start with {sorted(state)[:5]}") from e
+    return dict(image_size=grid * patch_size, patch_size=patch_size, embed_dim=embed_dim, depth=depth, mlp_ratio=mlp_ratio)
+
+
+def check_state_shapes(vit: VisionTransformer, state: dict[str, torch.Tensor], source: str) -> None:
+    """Raise a ValueError listing every missing, unexpected or mis-shaped key, with both shapes."""
+    expected = {k: tuple(v.shape) for k, v in vit.state_dict().items()}
+    problems = [f"missing {k} {shape}" for k, shape in expected.items() if k not in state]
+    problems += [f"unexpected {k} {tuple(v.shape)}" for k, v in state.items() if k not in expected]
+    problems += [
+        f"{k}: checkpoint {tuple(state[k].shape)} vs model {shape}"
+        for k, shape in expected.items() if k in state and tuple(state[k].shape) != shape
+    ]
+    if problems:
+        raise ValueError(
+            f"{source} does not fit ViT {vit.config}: " + "; ".join(problems[:8])
+            + (f"; ... {len(problems) - 8} more" if len(problems) > 8 else "")
+            + f". The checkpoint's shapes say {shapes_config(state)}"
+        )
+
+
+def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
+    """A timm-layout encoder state dict from .safetensors or .pth/.pt (torch.load with weights_only=True)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"no encoder checkpoint at {path}")
+    if path.suffix == ".safetensors":
+        state = load_file(str(path))
+    elif path.suffix in (".pth", ".pt"):
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = state.get("model", state)
+    else:
+        raise ValueError(f"{path}: expected a .safetensors, .pth or .pt checkpoint")
+    if any(k.startswith("encoder.") for k in state):  # a full learner.mae checkpoint: keep its encoder
+        state = {k[len("encoder."):]: v for k, v in state.items() if k.startswith("encoder.")}
+    return {k: v for k, v in state.items() if not k.startswith(IGNORED_PREFIXES)}
+
+
+def sidecar_config(path: Path) -> ViTConfig | None:
+    """The ViT configuration from a JSON beside the checkpoint (same stem, .json), if there is one."""
+    sidecar = path.with_suffix(".json")
+    if not sidecar.is_file():
+        return None
+    meta = json.loads(sidecar.read_text())
+    if "vit_config" not in meta:
+        raise ValueError(f"{sidecar} has no 'vit_config' entry")
+    return config_from_dict(meta["vit_config"])
+
+
+def resolve_config(state: dict[str, torch.Tensor], path: Path, config: str | ViTConfig | None) -> ViTConfig:
+    """The checkpoint's architecture: side-car JSON, else the caller's config, else the named config whose shapes
+    match. The head count cannot be read from shapes, so a disagreement between sources is refused, and a head
+    count that differs from a named configuration with identical shapes is warned about."""
+    given = VIT_CONFIGS[config] if isinstance(config, str) else config
+    stated = sidecar_config(path)
+    if stated is not None and given is not None and stated != given:
+        raise ValueError(f"{path.with_suffix('.json')} says the checkpoint is {stated}, but {given} was asked for"
+                         + (" (wrong head count: features would be silently wrong)" if stated.num_heads != given.num_heads else ""))
+    shapes = shapes_config(state)
+    same_shapes = {name: c for name, c in VIT_CONFIGS.items() if {k: getattr(c, k) for k in shapes} == shapes}
+    if stated is not None or given is not None:
+        chosen = stated or given
+        for name, c in same_shapes.items():
+            if c.num_heads != chosen.num_heads and stated is None:
+                warnings.warn(f"{path}: its shapes match {name}, which has {c.num_heads} heads, but it is being loaded "
+                              f"with {chosen.num_heads}; if it was trained with {c.num_heads} heads its features will be "
+                              "wrong without any error (shapes do not reveal the head count)", stacklevel=3)
+        return chosen
+    if not same_shapes:
+        raise ValueError(f"{path}: shapes {shapes} match no named configuration in {sorted(VIT_CONFIGS)}; pass "
+                         "config=ViTConfig(...) with the head count it was trained with")
+    name, chosen = next(iter(same_shapes.items()))
+    warnings.warn(f"{path}: no side-car JSON; taking the head count from the named configuration {name} "
+                  f"({chosen.num_heads} heads), since shapes do not reveal it", stacklevel=3)
+    return chosen
+
+
+def build_random(config: ViTConfig, seed: int = RANDOM_SEED) -> VisionTransformer:
+    """A ViT with MAE's initialisation drawn from a fixed seed, without touching the global RNG."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return VisionTransformer(config)
+
+
+def load_vit(source: str | Path = "default", config: str | ViTConfig | None = None) -> VisionTransformer:
+    """The fp32 ViT behind load_encoder (see there)."""
+    if source == "random":
+        return build_random(VIT_CONFIGS[DEFAULT_CONFIG] if config is None else
+                            (VIT_CONFIGS[config] if isinstance(config, str) else config))
+    path = PRETRAINED_DIR / "encoder.safetensors" if source == "default" else Path(source)
+    state = read_state_dict(path)
+    vit = VisionTransformer(resolve_config(state, path, config))
+    check_state_shapes(vit, state, str(path))
+    vit.load_state_dict({k: v.float() for k, v in state.items()})
+    return vit
+
+
+def load_encoder(source: str | Path = "default", config: str | ViTConfig | None = None, precision: str = "auto",
+                 device: str | torch.device | None = None) -> FrozenEncoder:
+    """"default" (the shipped MAE encoder), "random" (fixed-seed init of config, default DEFAULT_CONFIG) or a
+    checkpoint path. config: a name in VIT_CONFIGS or a ViTConfig, for checkpoints without a side-car JSON."""
+    return FrozenEncoder(load_vit(source, config), precision=precision, device=device)

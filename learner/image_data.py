@@ -1,0 +1,140 @@
+"""Images for MAE pre-training, behind one interface: an ImageSource yields (H, W, 3) uint8 RGB arrays.
+
+Sources: image folders (jpg/png/pgm/ppm, recursive), MCAP recordings (through a reader callable supplied by the
+recorder's side), and simulator wrist frames (sim.make_vec_env under random motions). build_image_bank turns
+sources into one (N, S, S, 3) uint8 array, the form pre-training samples from.
+"""
+import abc
+import warnings
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".pgm", ".ppm")
+
+
+class ImageSource(abc.ABC):
+    """A finite stream of RGB images, each (H, W, 3) uint8 of any size."""
+
+    @abc.abstractmethod
+    def __iter__(self) -> Iterator[np.ndarray]: ...
+
+
+def read_image(path: Path) -> np.ndarray:
+    """-> (H, W, 3) uint8 RGB; grey and palette images are expanded, alpha is dropped."""
+    with Image.open(path) as im:
+        if im.mode in ("I;16", "I;16B", "I"):  # 16-bit grey (some ViSP frames): scale to 8 bits
+            arr = np.asarray(im, dtype=np.float64)
+            arr = (255.0 * arr / max(arr.max(), 1.0)).astype(np.uint8)
+            return np.repeat(arr[:, :, None], 3, axis=2)
+        return np.asarray(im.convert("RGB"))
+
+
+class ImageFolder(ImageSource):
+    """Every image file under root (recursive, sorted paths). Unreadable files are skipped with a warning that
+    names them, so one bad file in a gathered folder does not stop a pre-training run."""
+
+    def __init__(self, root: str | Path, min_side: int = 32):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"image folder {self.root} does not exist")
+        self.min_side = min_side
+
+    def paths(self) -> list[Path]:
+        return sorted(p for p in self.root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        for path in self.paths():
+            try:
+                image = read_image(path)
+            except (OSError, ValueError) as e:
+                warnings.warn(f"skipping unreadable image {path}: {e}", stacklevel=2)
+                continue
+            if min(image.shape[:2]) < self.min_side:
+                warnings.warn(f"skipping {path}: {image.shape[1]}x{image.shape[0]} is smaller than {self.min_side} px")
+                continue
+            yield image
+
+
+def image_message_to_array(msg) -> np.ndarray:
+    """A sensor_msgs/Image-like message (height, width, encoding, step, data) -> (H, W, 3) uint8 RGB."""
+    channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}
+    if msg.encoding not in channels:
+        raise ValueError(f"image encoding {msg.encoding!r} is not supported; expected one of {sorted(channels)}")
+    c = channels[msg.encoding]
+    rows = np.frombuffer(bytes(msg.data), dtype=np.uint8).reshape(msg.height, msg.step)
+    arr = rows[:, : msg.width * c].reshape(msg.height, msg.width, c)
+    if msg.encoding == "mono8":
+        return np.repeat(arr, 3, axis=2)
+    if msg.encoding.startswith("bgr"):
+        arr = arr[:, :, 2::-1]
+    return np.ascontiguousarray(arr[:, :, :3])
+
+
+class McapImages(ImageSource):
+    """Images recorded in an MCAP file. reader(path) yields its image messages (sensor_msgs/Image layout); the
+    recorder's side supplies it, so that learner/ does not depend on the recording format."""
+
+    def __init__(self, path: str | Path, reader: Callable[[Path], Iterable], every: int = 1):
+        self.path = Path(path)
+        self.reader = reader
+        self.every = every
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        for i, msg in enumerate(self.reader(self.path)):
+            if i % self.every == 0:
+                yield image_message_to_array(msg)
+
+
+class SimFrames(ImageSource):
+    """Wrist-camera frames from the simulator under random, temporally smooth joint motions.
+
+    Every episode of sim re-draws its goal/object placement; frames are taken every `every` control steps so that
+    consecutive ones differ.
+    """
+
+    def __init__(self, task: str = "FrankaReach", num_frames: int = 1000, image_size: int = 64, num_envs: int = 8,
+                 every: int = 4, seed: int = 0):
+        self.task, self.num_frames, self.image_size = task, num_frames, image_size
+        self.num_envs, self.every, self.seed = num_envs, every, seed
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        from sim import EnvConfig, make_vec_env  # late: sim is only needed for this source
+
+        env = make_vec_env(EnvConfig(task=self.task, num_envs=self.num_envs, image_size=self.image_size, seed=self.seed))
+        rng = np.random.default_rng(self.seed)
+        action = np.zeros((env.num_envs, env.action_dim), np.float32)
+        try:
+            env.reset()
+            produced, step = 0, 0
+            while produced < self.num_frames:
+                # Smoothed noise: wanders over the workspace instead of jittering in place.
+                action = np.clip(0.8 * action + 0.5 * rng.standard_normal(action.shape), -1, 1).astype(np.float32)
+                obs, _, _, _ = env.step(action)
+                step += 1
+                if step % self.every:
+                    continue
+                for image in obs.image[: self.num_frames - produced]:
+                    yield image
+                    produced += 1
+        finally:
+            env.close()
+
+
+def square_resize(image: np.ndarray, size: int) -> np.ndarray:
+    """(H, W, 3) uint8 -> (size, size, 3) uint8: the centred square of side min(H, W), resized (antialiased)."""
+    h, w = image.shape[:2]
+    side = min(h, w)
+    top, left = (h - side) // 2, (w - side) // 2
+    square = Image.fromarray(image[top : top + side, left : left + side])
+    return np.asarray(square.resize((size, size), Image.Resampling.BICUBIC if side < size else Image.Resampling.BOX))
+
+
+def build_image_bank(sources: Iterable[ImageSource], size: int = 96) -> np.ndarray:
+    """-> (N, size, size, 3) uint8, every image of every source centre-cropped to a square and resized."""
+    images = [square_resize(im, size) for source in sources for im in source]
+    if not images:
+        raise ValueError("the image sources yielded no images")
+    return np.stack(images)
