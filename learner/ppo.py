@@ -111,8 +111,8 @@ class PPO:
                 ratio = log_ratio.exp()
                 with torch.no_grad():
                     # http://joschu.net/blog/kl-approx.html
-                    approx_kls.append(float(((ratio - 1) - log_ratio).mean()))
-                    clip_fractions.append(float(((ratio - 1.0).abs() > cfg.clip_coef).float().mean()))
+                    approx_kls.append(((ratio - 1) - log_ratio).mean().item())
+                    clip_fractions.append(((ratio - 1.0).abs() > cfg.clip_coef).float().mean().item())
 
                 mb_advantages = advantages[idx]
                 policy_loss = torch.max(-mb_advantages * ratio,
@@ -129,12 +129,12 @@ class PPO:
         self.iteration += 1
         return {
             "charts/learning_rate": learning_rate,
-            "charts/action_std": float(self.actor_critic.log_std.exp().mean()),
-            "losses/policy_loss": float(policy_loss),
-            "losses/value_loss": float(value_loss),
-            "losses/entropy": float(entropy_loss),
+            "charts/action_std": self.actor_critic.log_std.exp().mean().item(),
+            "losses/policy_loss": policy_loss.item(),
+            "losses/value_loss": value_loss.item(),
+            "losses/entropy": entropy_loss.item(),
             "losses/approx_kl": sum(approx_kls) / len(approx_kls),
             "losses/clip_fraction": sum(clip_fractions) / len(clip_fractions),
-            "losses/grad_norm": float(grad_norm),
+            "losses/grad_norm": grad_norm.item(),
             "losses/explained_variance": explained_variance(batch.values, batch.returns),
         }
