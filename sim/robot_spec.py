@@ -32,12 +32,18 @@ class RobotSpec:
     """PD stiffness of the hand joints."""
     hand_damping: float = 100.0
     """PD damping of the hand joints."""
+    hand_effort: float = 200.0
+    """Force/torque limit of the hand joints' drives (PixMC raises the Franka fingers' to 200)."""
     arm_speed_scale: float = 1.0
     """Scale of the delta-target action on the arm joints (PixMC: 1.0)."""
     hand_speed_scale: float = 0.1
     """Scale of the delta-target action on the hand joints (PixMC: 0.1)."""
     camera_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Camera position in the camera link's frame (metres)."""
+    camera_forward: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    """Viewing direction in the camera link's frame (Franka: along the fingers)."""
+    camera_up: tuple[float, float, float] = (-1.0, 0.0, 0.0)
+    """Image-up direction in the camera link's frame (chosen so the fingers sit at the top of the frame)."""
 
     @property
     def joints(self) -> tuple[str, ...]:

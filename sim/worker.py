@@ -1,0 +1,151 @@
+"""Envs split over worker processes (one `LocalVecEnv` each) behind the same API as `LocalVecEnv`.
+
+A worker is `python -m sim.worker CONFIG_JSON FIRST_INDEX`, talking over its stdin/stdout in a byte protocol
+(no pickle): requests are b"R" (reset), b"S" + float32 actions, b"C" (close); replies are b"O" + the raw
+bytes of its step records, or b"E" + length + a traceback. A worker that dies makes the parent raise.
+"""
+import dataclasses
+import json
+import os
+import struct
+import subprocess
+import sys
+import traceback
+
+import numpy as np
+
+from sim.config import EnvConfig
+from sim.vec_env import EnvLayout, VecEnvAttributes, split_records
+
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+
+def read_exact(stream, n: int) -> bytes:
+    chunks, left = [], n
+    while left:
+        chunk = stream.read(left)
+        if not chunk:
+            raise EOFError(f"stream closed with {left} of {n} bytes unread")
+        chunks.append(chunk)
+        left -= len(chunk)
+    return b"".join(chunks)
+
+
+def serve(cfg: EnvConfig, first_index: int, requests, replies) -> None:
+    """Worker loop: builds the envs, then answers requests until b"C" or end of input."""
+    from sim.vec_env import LocalVecEnv
+
+    def reply_error() -> None:
+        text = traceback.format_exc().encode()
+        replies.write(b"E" + struct.pack("<I", len(text)) + text)
+        replies.flush()
+
+    try:
+        env = LocalVecEnv(cfg, first_index)
+    except Exception:
+        reply_error()
+        return
+    replies.write(b"O")
+    replies.flush()
+    action_bytes = cfg.num_envs * env.action_dim * 4
+    while True:
+        command = requests.read(1)
+        if command in (b"", b"C"):
+            env.close()
+            return
+        try:
+            if command == b"R":
+                records = env.reset_records()
+            elif command == b"S":
+                actions = np.frombuffer(read_exact(requests, action_bytes), np.float32)
+                records = env.step_records(actions.reshape(cfg.num_envs, env.action_dim))
+            else:
+                raise ValueError(f"unknown worker command {command!r}")
+            replies.write(b"O" + records.tobytes())
+            replies.flush()
+        except Exception:
+            reply_error()
+
+
+class WorkerVecEnv(VecEnvAttributes):
+    """cfg.num_envs envs split as evenly as possible over num_workers processes; env i keeps seed + i."""
+
+    def __init__(self, cfg: EnvConfig, num_workers: int):
+        if not 1 <= num_workers <= cfg.num_envs:
+            raise ValueError(f"num_workers must be in 1..num_envs={cfg.num_envs}, got {num_workers}")
+        self._set_attributes(cfg, EnvLayout.of(cfg))
+        self.dtype = self.layout.record_dtype()
+        sizes = [cfg.num_envs // num_workers + (k < cfg.num_envs % num_workers) for k in range(num_workers)]
+        starts = np.cumsum([0] + sizes[:-1])
+        env = dict(os.environ, **WORKER_ENV)
+        self.workers, self.sizes = [], sizes
+        for start, size in zip(starts, sizes):
+            part = dataclasses.replace(cfg, num_envs=size)
+            self.workers.append(subprocess.Popen(
+                [sys.executable, "-m", "sim.worker", json.dumps(dataclasses.asdict(part)), str(start)],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, cwd=os.path.dirname(os.path.dirname(
+                    os.path.abspath(__file__)))))
+        for k in range(num_workers):
+            self._receive(k, 0)
+
+    def _receive(self, k: int, num_records: int) -> np.ndarray:
+        worker = self.workers[k]
+        try:
+            status = read_exact(worker.stdout, 1)
+            if status == b"E":
+                (length,) = struct.unpack("<I", read_exact(worker.stdout, 4))
+                raise RuntimeError(f"sim worker {k} (pid {worker.pid}) failed:\n"
+                                   f"{read_exact(worker.stdout, length).decode()}")
+            return np.frombuffer(read_exact(worker.stdout, num_records * self.dtype.itemsize), self.dtype)
+        except (EOFError, BrokenPipeError) as e:
+            code = worker.wait(timeout=10)
+            self.close()
+            raise RuntimeError(f"sim worker {k} (pid {worker.pid}) died with exit code {code}") from e
+
+    def _request(self, payloads: list[bytes]) -> np.ndarray:
+        for k, (worker, payload) in enumerate(zip(self.workers, payloads)):
+            try:
+                worker.stdin.write(payload)
+                worker.stdin.flush()
+            except BrokenPipeError:
+                self._receive(k, 0)  # raises with the worker's exit code
+        return np.concatenate([self._receive(k, n) for k, n in enumerate(self.sizes)])
+
+    def reset(self):
+        return split_records(self._request([b"R"] * len(self.workers)))[0]
+
+    def step(self, actions):
+        actions = self.check_actions(actions)
+        bounds = np.cumsum([0] + self.sizes)
+        return split_records(self._request(
+            [b"S" + actions[a:b].tobytes() for a, b in zip(bounds[:-1], bounds[1:])]))
+
+    def close(self) -> None:
+        for worker in self.workers:
+            if worker.poll() is None:
+                try:
+                    worker.stdin.write(b"C")
+                    worker.stdin.close()
+                except (BrokenPipeError, ValueError):
+                    pass
+        for worker in self.workers:
+            try:
+                worker.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                worker.kill()
+                worker.wait()
+            worker.stdout.close()
+        self.workers = []
+
+    def __del__(self):
+        if getattr(self, "workers", None):
+            self.close()
+
+
+def main() -> None:
+    cfg = EnvConfig(**json.loads(sys.argv[1]))
+    serve(cfg, int(sys.argv[2]), sys.stdin.buffer, sys.stdout.buffer)
+
+
+if __name__ == "__main__":
+    main()
