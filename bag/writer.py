@@ -122,8 +122,10 @@ class McapFile:
         self._stream = open(path, "wb")
         compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                        "none": CompressionType.NONE}[config.compression]
+        # No ATTACHMENT index: an empty index group gets a summary offset that checkers flag. METADATA
+        # stays: rosbag2 finds its `rosbag2` record through the metadata index.
         self._mcap = Writer(self._stream, chunk_size=config.chunk_size, compression=compression,
-                            index_types=IndexType.CHUNK | IndexType.MESSAGE)
+                            index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA)
         self._mcap.start(profile="ros2", library="precontrol-bag")
         self._stream.flush()
         self._schemas: dict[str, int] = {}

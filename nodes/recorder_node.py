@@ -64,8 +64,8 @@ def declare_config(node: Node, cls):
     for f in fields(cls):
         default = f.default_factory() if callable(f.default_factory) else f.default
         if f.type == list[str] and not default:
-            node.declare_parameter(f.name, Parameter.Type.STRING_ARRAY)
-            values[f.name] = list(node.get_parameter(f.name).value or [])
+            # An empty list has no parameter type of its own: declare the type, the value may stay unset.
+            values[f.name] = list(node.declare_parameter(f.name, Parameter.Type.STRING_ARRAY).value or [])
         else:
             values[f.name] = node.declare_parameter(f.name, default).value
     return cls(**values)

@@ -1,0 +1,224 @@
+"""The recorder node in its own process over real DDS; its bag read back with rosbags (an independent reader)."""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from rosbags.highlevel import AnyReader
+
+from bag.reader import BagReader
+from bag.recover import recover
+
+ROOT = Path(__file__).resolve().parents[1]
+N = 60
+
+# Publishes deterministic messages (value i in each) after every stream has a subscriber, plus one latched
+# String on /weights published before anyone listens.
+PUBLISHER = r"""
+import sys, time, array
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, DurabilityPolicy
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Float64MultiArray, String
+from precontrol_interfaces.msg import ActionBatch
+count, rate = int(sys.argv[1]), float(sys.argv[2])
+rclpy.init()
+node = Node("test_publisher")
+weights = node.create_publisher(String, "/weights", QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+weights.publish(String(data="weights-v1"))
+pubs = {"/camera/image": node.create_publisher(Image, "/camera/image", 10),
+        "/joint_states": node.create_publisher(JointState, "/joint_states", 10),
+        "/commands": node.create_publisher(Float64MultiArray, "/commands", 10),
+        "/actions": node.create_publisher(ActionBatch, "/actions", 10)}
+deadline = time.time() + 20
+while any(p.get_subscription_count() == 0 for p in pubs.values()) and time.time() < deadline:
+    rclpy.spin_once(node, timeout_sec=0.05)
+time.sleep(0.5)
+print("publishing", flush=True)
+for i in range(count):
+    stamp = node.get_clock().now().to_msg()
+    stamp.sec, stamp.nanosec = i, 1000 * i
+    img = Image(height=6, width=8, encoding="rgb8", step=24)
+    img.header.stamp = stamp
+    img.data = bytes((i + k) % 256 for k in range(6 * 8 * 3))
+    pubs["/camera/image"].publish(img)
+    js = JointState(name=["j0", "j1"], position=[float(i), -float(i)], velocity=[0.5 * i, 0.0])
+    js.header.stamp = stamp
+    pubs["/joint_states"].publish(js)
+    pubs["/commands"].publish(Float64MultiArray(data=[0.25 * i, 1.0]))
+    ab = ActionBatch(sequence=i, policy_version=7, num_envs=1, action_dim=2, actions=array.array("f", [i, i + 0.5]))
+    ab.header.stamp = stamp
+    pubs["/actions"].publish(ab)
+    rclpy.spin_once(node, timeout_sec=0)
+    time.sleep(1.0 / rate)
+time.sleep(1.0)
+print("done", flush=True)
+"""
+
+STREAMS = ["/camera/image:sensor_msgs/msg/Image", "/joint_states:sensor_msgs/msg/JointState",
+           "/commands:std_msgs/msg/Float64MultiArray", "/actions:precontrol_interfaces/msg/ActionBatch"]
+
+
+def ros_env(tmp_path: Path) -> dict:
+    env = dict(os.environ, ROS_LOG_DIR=str(tmp_path / "roslog"), PYTHONPATH=str(ROOT))
+    return env
+
+
+def start_recorder(bag_dir: Path, tmp_path: Path, topics=STREAMS, **params) -> subprocess.Popen:
+    args = [sys.executable, "-m", "nodes.recorder_node", "--ros-args", "-p", f"output_dir:={bag_dir}",
+            "-p", "topics:=[" + ",".join(f"'{t}'" for t in topics) + "]"]
+    for key, value in params.items():
+        args += ["-p", f"{key}:={value}"]
+    log = open(tmp_path / "recorder.log", "ab")
+    proc = subprocess.Popen(args, cwd=ROOT, env=ros_env(tmp_path), stdout=log, stderr=subprocess.STDOUT)
+    wait_for_text(tmp_path / "recorder.log", "recording to", proc)
+    return proc
+
+
+def wait_for_text(path: Path, text: str, proc: subprocess.Popen, timeout: float = 20.0):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return
+        if proc.poll() is not None:
+            raise RuntimeError(f"process exited {proc.returncode}: {path.read_text(errors='replace')}")
+        time.sleep(0.05)
+    raise TimeoutError(f"no {text!r} in {path}")
+
+
+def publish(tmp_path: Path, count=N, rate=100.0) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", PUBLISHER, str(count), str(rate)], cwd=ROOT,
+                            env=ros_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def stop(proc: subprocess.Popen, sig=signal.SIGINT, timeout=15.0) -> int:
+    proc.send_signal(sig)
+    return proc.wait(timeout=timeout)
+
+
+def rosbags_messages(path: Path) -> dict:
+    """topic -> list of (deserialized message, log_time) read with rosbags."""
+    out = {}
+    with AnyReader([path]) as reader:
+        for conn, t, raw in reader.messages():
+            out.setdefault(conn.topic, []).append((reader.deserialize(raw, conn.msgtype), t))
+    return out
+
+
+def check_stream_values(msgs: dict, count: int):
+    for i, (img, _) in enumerate(msgs["/camera/image"][:count]):
+        assert (img.height, img.width, img.encoding, img.step) == (6, 8, "rgb8", 24)
+        assert bytes(img.data) == bytes((i + k) % 256 for k in range(144))
+        assert (img.header.stamp.sec, img.header.stamp.nanosec) == (i, 1000 * i)
+    for i, (js, _) in enumerate(msgs["/joint_states"][:count]):
+        assert list(js.name) == ["j0", "j1"]
+        assert js.position.tolist() == [i, -i] and js.velocity.tolist() == [0.5 * i, 0.0]
+        assert len(js.effort) == 0
+    for i, (cmd, _) in enumerate(msgs["/commands"][:count]):
+        assert cmd.data.tolist() == [0.25 * i, 1.0]
+    for i, (ab, _) in enumerate(msgs["/actions"][:count]):
+        assert (ab.sequence, ab.policy_version, ab.num_envs, ab.action_dim) == (i, 7, 1, 2)
+        assert np.array_equal(ab.actions, np.array([i, i + 0.5], np.float32))
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """One recording of the test publisher, stopped with SIGINT."""
+    tmp_path = tmp_path_factory.mktemp("rec")
+    bag_dir = tmp_path / "bag"
+    recorder = start_recorder(bag_dir, tmp_path)
+    before = time.time_ns()
+    pub = publish(tmp_path)
+    out, _ = pub.communicate(timeout=60)
+    assert pub.returncode == 0, out
+    time.sleep(0.5)
+    assert stop(recorder) == 0, (tmp_path / "recorder.log").read_text()
+    return bag_dir, before, time.time_ns()
+
+
+def test_every_message_recorded_equal_to_what_was_published(recorded):
+    bag_dir, before, after = recorded
+    msgs = rosbags_messages(bag_dir)
+    for topic in ("/camera/image", "/joint_states", "/commands", "/actions"):
+        assert len(msgs[topic]) == N, topic
+    check_stream_values(msgs, N)
+    # The latched weights were published before the recorder subscribed: kept through transient_local.
+    assert [m.data for m, _ in msgs["/weights"]] == ["weights-v1"]
+    times = [t for _, t in msgs["/joint_states"]]
+    assert times == sorted(times) and before < times[0] and times[-1] < after
+
+
+def test_file_is_structured_like_rosbag2(recorded):
+    bag_dir, _, _ = recorded
+    files = sorted(bag_dir.glob("*.mcap"))
+    assert [f.name for f in files] == ["bag_0.mcap"] and (bag_dir / "metadata.yaml").is_file()
+    with open(files[0], "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+        schemas = {s.name: s for s in summary.schemas.values()}
+        image_schema = schemas["sensor_msgs/msg/Image"]
+        assert image_schema.encoding == "ros2msg"
+        assert b"\n" + b"=" * 80 + b"\nMSG: std_msgs/Header\n" in image_schema.data
+        assert b"MSG: builtin_interfaces/Time" in image_schema.data
+        channels = {c.topic: c for c in summary.channels.values()}
+        assert all(c.message_encoding == "cdr" for c in channels.values())
+        assert "durability: transient_local" in channels["/weights"].metadata["offered_qos_profiles"]
+        assert "durability: volatile" in channels["/joint_states"].metadata["offered_qos_profiles"]
+        assert all(c.metadata["topic_type_hash"].startswith("RIHS01_") for c in channels.values())
+        assert {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
+        assert summary.statistics.message_count == sum(summary.statistics.channel_message_counts.values())
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert "message_count: " in metadata["rosbag2"]["serialized_metadata"]
+        for _, channel, message in reader.iter_messages(topics=["/commands"]):
+            assert message.publish_time <= message.log_time < message.publish_time + 1_000_000_000
+
+
+def test_sigkill_leaves_a_readable_file_and_recover_makes_it_whole(tmp_path):
+    bag_dir = tmp_path / "bag"
+    # Small chunks so that a short run closes several before the kill.
+    recorder = start_recorder(bag_dir, tmp_path, chunk_size=4096)
+    pub = publish(tmp_path, count=200, rate=100.0)
+    while pub.stdout.readline().strip() != "publishing":
+        assert pub.poll() is None
+    time.sleep(1.2)
+    recorder.kill()
+    recorder.wait(timeout=10)
+    pub.communicate(timeout=60)
+    killed = bag_dir / "bag_0.mcap"
+    partial = BagReader(killed)
+    assert not partial.files[0].complete
+    kept = list(partial.messages())
+    assert len(kept) > 50, "chunks closed before the kill must be on disk"
+    assert len([m for m in kept if m.topic == "/joint_states"]) < 200
+    whole = tmp_path / "recovered.mcap"
+    assert recover(killed, whole) == len(kept)
+    with open(whole, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count == len(kept)
+    msgs = rosbags_messages(whole)
+    count = len(msgs["/camera/image"])
+    assert count > 0 and count == len({t for _, t in msgs["/camera/image"]})
+    check_stream_values(msgs, count)
+
+
+def test_split_by_size(tmp_path):
+    bag_dir = tmp_path / "bag"
+    recorder = start_recorder(bag_dir, tmp_path, chunk_size=2048, max_file_bytes=8192)
+    pub = publish(tmp_path)
+    out, _ = pub.communicate(timeout=60)
+    assert pub.returncode == 0, out
+    time.sleep(0.5)
+    assert stop(recorder, signal.SIGTERM) == 0
+    files = sorted(bag_dir.glob("*.mcap"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
+    assert len(files) >= 3
+    assert [f.name for f in files] == [f"bag_{i}.mcap" for i in range(len(files))]
+    msgs = rosbags_messages(bag_dir)
+    assert all(len(msgs[t]) == N for t in ("/camera/image", "/joint_states", "/commands", "/actions"))
+    check_stream_values(msgs, N)
