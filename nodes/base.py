@@ -1,0 +1,108 @@
+"""What every precontrol node needs, so that role nodes stay short.
+
+- `PrecontrolNode(name, ConfigType)`: declares one ROS parameter per field of a config dataclass, with the
+  field's default, so `--ros-args -p field:=value` and remapping work; `self.config` holds the values.
+- `self.subscribe(...)`: a subscription whose callback is guarded: a message that makes it raise is logged,
+  counted in `self.malformed_messages[topic]`, and dropped, and the node keeps running.
+- `run_node(factory)`: the process main(): init, spin until SIGINT/SIGTERM, clean shutdown, exit code.
+"""
+import dataclasses
+import sys
+import typing
+from collections import Counter
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+
+Config = TypeVar("Config")
+SCALAR_TYPES = (bool, int, float, str)
+
+
+def _coerce(name: str, value: Any, field_type: Any) -> Any:
+    """A parameter value as the config field's type; ValueError naming the parameter when it does not fit."""
+    origin = typing.get_origin(field_type)
+    if origin in (list, tuple):
+        (item_type, *_) = typing.get_args(field_type) or (str,)
+        if not isinstance(value, Sequence) or isinstance(value, str):
+            raise ValueError(f"parameter {name!r} must be a list of {item_type.__name__}, got {value!r}")
+        return origin(_coerce(name, item, item_type) for item in value)
+    if field_type is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)  # `-p rate:=10` parses as an integer
+    if field_type not in SCALAR_TYPES or type(value) is not field_type:
+        raise ValueError(f"parameter {name!r} must be {getattr(field_type, '__name__', field_type)}, "
+                         f"got {value!r}")
+    return value
+
+
+def declare_config(node: Node, config_type: type[Config]) -> Config:
+    """Declare a ROS parameter per dataclass field (default: the field's default) and read them back."""
+    hints = typing.get_type_hints(config_type)
+    values = {}
+    for field in dataclasses.fields(config_type):
+        if field.default is not dataclasses.MISSING:
+            default = field.default
+        elif field.default_factory is not dataclasses.MISSING:
+            default = field.default_factory()
+        else:
+            raise TypeError(f"{config_type.__name__}.{field.name} needs a default to become a parameter")
+        if isinstance(default, tuple):
+            default = list(default)
+        # Dynamic typing lets `_coerce` accept an integer for a float field instead of rclpy refusing it.
+        parameter = node.declare_parameter(field.name, default, ParameterDescriptor(dynamic_typing=True))
+        values[field.name] = _coerce(field.name, parameter.value, hints[field.name])
+    return config_type(**values)
+
+
+class PrecontrolNode(Node):
+    """A node with a typed config from ROS parameters and guarded subscriptions."""
+
+    def __init__(self, name: str, config_type: type[Config], **node_kwargs):
+        super().__init__(name, **node_kwargs)
+        self.config: Config = declare_config(self, config_type)
+        self.malformed_messages: Counter[str] = Counter()
+
+    def guarded(self, callback: Callable[[Any], None], what: str) -> Callable[[Any], None]:
+        """`callback`, except that an exception it raises is logged and counted under `what`, not raised."""
+        def guarded_callback(msg):
+            try:
+                callback(msg)
+            except Exception as error:  # one bad message must not take the node down
+                self.malformed_messages[what] += 1
+                self.get_logger().warning(
+                    f"dropped malformed message on {what} ({self.malformed_messages[what]} so far): "
+                    f"{type(error).__name__}: {error}", throttle_duration_sec=1.0)
+        return guarded_callback
+
+    def subscribe(self, msg_type, topic: str, callback: Callable[[Any], None], qos: QoSProfile):
+        return self.create_subscription(msg_type, topic, self.guarded(callback, self.resolve_topic_name(topic)),
+                                        qos)
+
+
+def run_node(node_factory: Callable[[], Node], args: list[str] | None = None) -> int:
+    """Init rclpy, build the node, spin until SIGINT/SIGTERM or rclpy shutdown, clean up; returns the exit
+    code (0 for a signal). Usage: `sys.exit(run_node(MyNode))` in the role module's main().
+
+    EventsExecutor receives several times faster than the default executor; its spin() ignores signals,
+    so the loop spins once at a time and checks rclpy.ok(), which rclpy's signal handlers clear.
+    """
+    rclpy.init(args=sys.argv if args is None else args)
+    node = None
+    try:
+        node = node_factory()
+        executor = EventsExecutor()
+        executor.add_node(node)
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

@@ -1,0 +1,117 @@
+"""nodes/base.py in real processes over real DDS: parameters and remapping, the malformed-message guard,
+clean exit on SIGINT and SIGTERM."""
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from sensor_msgs.msg import Image
+
+from listener import Listener
+from msgs_py.image import numpy_to_image
+from nodes.base import declare_config
+from nodes.graph import STEP_QOS
+
+TALKER = Path(__file__).with_name("talker_node.py")
+
+
+def start_talker(*ros_args: str, tmp_path: Path) -> subprocess.Popen:
+    env = dict(os.environ, ROS_LOG_DIR=str(tmp_path / "ros_log"))
+    return subprocess.Popen([sys.executable, str(TALKER), "--ros-args", *ros_args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def stop(process: subprocess.Popen, sig: signal.Signals, timeout: float = 5.0) -> tuple[int, float, str]:
+    start = time.monotonic()
+    process.send_signal(sig)
+    try:
+        output, _ = process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        output, _ = process.communicate()
+        pytest.fail(f"node did not stop within {timeout} s of {sig.name}:\n{output}")
+    return process.returncode, time.monotonic() - start, output
+
+
+@pytest.fixture
+def listener():
+    with Listener() as listener:
+        yield listener
+
+
+def test_parameters_remapping_guard_and_sigint(listener, tmp_path):
+    talker = start_talker("-p", "label:=hello", "-p", "period:=0.1", "-r", "count:=renamed",
+                          "-r", "__ns:=/t1", tmp_path=tmp_path)
+    try:
+        listener.listen("/t1/renamed")
+        messages = listener.messages["/t1/renamed"]
+        assert listener.spin_until(lambda: len(messages) >= 2, timeout=20), "no counts from the talker"
+        assert messages[-1]["label"] == "hello" and messages[-1]["period"] == 0.1
+        assert messages[-1]["count"] > messages[0]["count"]
+
+        images = listener.node.create_publisher(Image, "/t1/images", STEP_QOS)
+        assert listener.spin_until(lambda: images.get_subscription_count() == 1, timeout=10)
+        malformed = numpy_to_image(np.zeros((4, 4, 3), np.uint8))
+        malformed.data = bytes(5)
+        images.publish(malformed)
+        images.publish(numpy_to_image(np.zeros((4, 4, 3), np.uint8)))
+        assert listener.spin_until(lambda: messages[-1]["received"] == 1, timeout=10), messages[-1]
+        assert messages[-1]["malformed"] == 1
+        count_after_malformed = messages[-1]["count"]
+        assert listener.spin_until(lambda: messages[-1]["count"] > count_after_malformed + 2, timeout=10), \
+            "the talker stopped after a malformed message"
+    finally:
+        returncode, seconds, output = stop(talker, signal.SIGINT)
+    assert returncode == 0, output
+    assert "dropped malformed message on /t1/images (1 so far): ValueError" in output
+    assert "Traceback" not in output
+    assert seconds < 3
+
+
+def test_sigterm_stops_cleanly(listener, tmp_path):
+    talker = start_talker("-r", "__ns:=/t2", tmp_path=tmp_path)
+    listener.listen("/t2/count")
+    assert listener.spin_until(lambda: listener.messages["/t2/count"], timeout=20)
+    returncode, seconds, output = stop(talker, signal.SIGTERM)
+    assert returncode == 0, output
+    assert "Traceback" not in output
+    assert seconds < 3
+
+
+def test_wrong_parameter_type_fails_with_its_name(tmp_path):
+    talker = start_talker("-p", "period:=fast", tmp_path=tmp_path)
+    output, _ = talker.communicate(timeout=30)
+    assert talker.returncode != 0
+    assert "parameter 'period' must be float, got 'fast'" in output
+
+
+@dataclass
+class ExampleConfig:
+    rate: float = 2.5
+    count: int = 3
+    enabled: bool = False
+    name: str = "x"
+    gains: tuple[float, ...] = (1.0, 2.0)
+    topics: list[str] = field(default_factory=lambda: ["a"])
+
+
+def test_declare_config_defaults_and_overrides():
+    context = rclpy.Context()
+    rclpy.init(context=context, args=["--ros-args", "-p", "rate:=10", "-p", "enabled:=true",
+                                      "-p", "gains:=[3, 4]", "-p", "topics:=[b, c]"])
+    try:
+        node = rclpy.create_node("config_test", context=context)
+        config = declare_config(node, ExampleConfig)
+        assert config == ExampleConfig(rate=10.0, count=3, enabled=True, name="x", gains=(3.0, 4.0),
+                                       topics=["b", "c"])
+        assert isinstance(config.rate, float)
+        assert node.get_parameter("count").value == 3
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
