@@ -1,0 +1,171 @@
+"""precontrol's PPO against stable-baselines3's PPO on one task from oracle state, side by side.
+
+Both train on the same vectorised sim env (same envs, same worker processes, torch threads 1 in the trainer
+process) and are evaluated the same way: every --eval-interval env steps, --eval-episodes deterministic
+episodes on a separate evaluation env (learner.evaluate). Each stops at the first evaluation reaching
+--target success, or at --max-steps. Wall time counts training only (rollouts + updates), not evaluations.
+Prints one JSON line: per library the env steps and wall seconds to the target, and the wall-time ratio.
+
+    nice -n 10 .venv/bin/python bench/ppo_vs_sb3.py
+"""
+import argparse
+import dataclasses
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import torch
+from stable_baselines3 import PPO as SB3PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecEnv
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from learner.evaluate import evaluate  # noqa: E402
+from learner.metrics import read_metrics  # noqa: E402
+from learner.ppo import PPOConfig  # noqa: E402
+from learner.train import EVAL_SEED_OFFSET, TrainConfig, make_sim_env, train  # noqa: E402
+
+
+class StateVecEnv(VecEnv):
+    """SB3 VecEnv view of a sim vec env: observations are the oracle state, auto-reset is the sim's own.
+
+    The sim does not return the final observation of a truncated episode, so SB3, like precontrol by default,
+    treats timeouts as terminal.
+    """
+
+    def __init__(self, env):
+        self.env = env
+        box = gymnasium.spaces.Box(-np.inf, np.inf, (env.state_dim,), np.float32)
+        super().__init__(env.num_envs, box, gymnasium.spaces.Box(-1.0, 1.0, (env.action_dim,), np.float32))
+        self.actions = None
+
+    def reset(self):
+        return self.env.reset().state
+
+    def step_async(self, actions):
+        self.actions = np.clip(actions, -1.0, 1.0).astype(np.float32)
+
+    def step_wait(self):
+        obs, reward, done, info = self.env.step(self.actions)
+        infos = [{"episode": {"r": float(info["episode_return"][i]), "l": int(info["episode_length"][i]), "t": 0.0},
+                  "is_success": bool(info["episode_success"][i])} if done[i] else {} for i in range(self.num_envs)]
+        return obs.state, reward, done, infos
+
+    def close(self):
+        self.env.close()
+
+    def get_attr(self, attr_name, indices=None):
+        return [getattr(self.env, attr_name)] * self.num_envs
+
+    def set_attr(self, attr_name, value, indices=None):
+        raise NotImplementedError("the sim vec env has no per-env attributes to set")
+
+    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+        raise NotImplementedError("the sim vec env has no per-env methods")
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False] * self.num_envs
+
+
+class PeriodicEvaluation(BaseCallback):
+    """Evaluates every `interval` env steps with deterministic actions; stops SB3 at the target success."""
+
+    def __init__(self, args, eval_env):
+        super().__init__()
+        self.args, self.eval_env = args, eval_env
+        self.next_eval, self.eval_seconds, self.started = args.eval_interval, 0.0, 0.0
+        self.evals, self.reached_at = [], None
+
+    def _on_training_start(self):
+        self.started = time.perf_counter()
+
+    def _on_step(self) -> bool:
+        return self.reached_at is None  # False ends SB3's learn()
+
+    def _on_rollout_start(self):
+        # A rollout starts right after an update: the same point at which precontrol's trainer evaluates.
+        if self.num_timesteps < self.next_eval:
+            return
+        self.next_eval += self.args.eval_interval
+        eval_started = time.perf_counter()
+        result = evaluate(self.eval_env, lambda obs: self.model.predict(obs.state, deterministic=True)[0],
+                          self.args.eval_episodes)
+        self.eval_seconds += time.perf_counter() - eval_started
+        train_seconds = time.perf_counter() - self.started - self.eval_seconds
+        self.evals.append({"env_steps": self.num_timesteps, "success_rate": result.success_rate,
+                           "train_seconds": round(train_seconds, 1)})
+        print(f"[sb3] steps {self.num_timesteps:,} | eval success {result.success_rate:.2f} | "
+              f"train {train_seconds:.0f}s", flush=True)
+        if result.success_rate >= self.args.target and self.reached_at is None:
+            self.reached_at = self.evals[-1]
+
+
+def run_precontrol(args) -> dict:
+    steps_per_iteration = args.num_envs * args.horizon
+    run_dir = Path(tempfile.mkdtemp(prefix="bench-precontrol-"))
+    cfg = TrainConfig(task=args.task, num_envs=args.num_envs, num_workers=args.num_workers, horizon=args.horizon,
+                      total_steps=args.max_steps, seed=args.seed, run_dir=str(run_dir),
+                      checkpoint_every=10**9, eval_every=max(1, args.eval_interval // steps_per_iteration),
+                      eval_episodes=args.eval_episodes, eval_envs=args.eval_envs, target_success=args.target)
+    train(cfg, dataclasses.replace(PPOConfig(), learning_rate=args.learning_rate))
+    evals = [{"env_steps": r["global_step"], "success_rate": r["eval/success_rate"],
+              "train_seconds": round(r["time/train_seconds"], 1)}
+             for r in read_metrics(run_dir / "metrics.jsonl") if "eval/success_rate" in r]
+    reached = next((e for e in evals if e["success_rate"] >= args.target), None)
+    return {"reached": reached is not None, **(reached or evals[-1]), "evals": evals}
+
+
+def run_sb3(args) -> dict:
+    torch.manual_seed(args.seed)
+    env = StateVecEnv(make_sim_env(args.task, args.num_envs, 0, args.seed, args.num_workers))
+    eval_env = make_sim_env(args.task, args.eval_envs, 0, args.seed + EVAL_SEED_OFFSET, args.num_workers)
+    model = SB3PPO("MlpPolicy", env, n_steps=args.sb3_n_steps, batch_size=args.sb3_batch_size, n_epochs=10,
+                   learning_rate=args.sb3_learning_rate, gamma=0.99, gae_lambda=0.95, clip_range=0.2,
+                   policy_kwargs={"net_arch": {"pi": [256, 128, 64], "vf": [256, 128, 64]},
+                                  "activation_fn": torch.nn.ELU}, seed=args.seed, verbose=0, device="cpu")
+    callback = PeriodicEvaluation(args, eval_env)
+    try:
+        model.learn(total_timesteps=args.max_steps, callback=callback)
+    finally:
+        env.close()
+        eval_env.close()
+    reached = callback.reached_at
+    return {"reached": reached is not None, **(reached or callback.evals[-1]), "evals": callback.evals}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="FrankaReach")
+    parser.add_argument("--num-envs", type=int, default=64)
+    parser.add_argument("--num-workers", type=int, default=2)
+    parser.add_argument("--horizon", type=int, default=32, help="precontrol rollout length")
+    parser.add_argument("--learning-rate", type=float, default=1e-3, help="precontrol (MVP: 1e-3)")
+    parser.add_argument("--sb3-n-steps", type=int, default=32)
+    parser.add_argument("--sb3-batch-size", type=int, default=512)
+    parser.add_argument("--sb3-learning-rate", type=float, default=3e-4)
+    parser.add_argument("--max-steps", type=int, default=1_500_000)
+    parser.add_argument("--eval-interval", type=int, default=32_768, help="env steps between evaluations")
+    parser.add_argument("--eval-episodes", type=int, default=50)
+    parser.add_argument("--eval-envs", type=int, default=25)
+    parser.add_argument("--target", type=float, default=0.95)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--only", choices=("precontrol", "sb3"), default=None, help="run one side only")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    figures = {"task": args.task, "num_envs": args.num_envs, "num_workers": args.num_workers, "target": args.target}
+    if args.only != "sb3":
+        figures["precontrol"] = run_precontrol(args)
+    if args.only != "precontrol":
+        figures["sb3"] = run_sb3(args)
+    if "precontrol" in figures and "sb3" in figures:
+        figures["wall_ratio_precontrol_over_sb3"] = round(
+            figures["precontrol"]["train_seconds"] / max(figures["sb3"]["train_seconds"], 1e-9), 3)
+    print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,50 @@
+"""The trainer end to end on real PyBullet FrankaReach, and its command line."""
+import csv
+import json
+
+import pytest
+
+from learner.checkpoint import load_policy
+from learner.metrics import read_metrics
+from learner.train import build_parser, main
+
+REQUIRED_METRICS = ("charts/episodic_return", "charts/success_rate", "charts/SPS", "losses/approx_kl",
+                    "losses/clip_fraction", "losses/value_loss", "losses/explained_variance")
+
+
+def test_trainer_runs_frankareach_and_writes_its_records(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    main(["--num-envs", "4", "--num-workers", "2", "--horizon", "8", "--total-steps", "64", "--eval-envs", "2",
+          "--eval-episodes", "2", "--eval-every", "2", "--checkpoint-every", "1", "--num-minibatches", "2",
+          "--run-dir", str(run_dir)])
+    out = capsys.readouterr().out
+    assert "[train] iter 2/2 | steps 64/64" in out and "steps/s" in out and "ETA" in out and "success" in out
+
+    rows = read_metrics(run_dir / "metrics.jsonl")
+    assert [r["iteration"] for r in rows] == [1, 2]
+    for key in REQUIRED_METRICS:
+        assert key in rows[0], key
+    assert "eval/success_rate" in rows[1] and "eval/success_rate" not in rows[0]
+    with (run_dir / "metrics.csv").open() as f:
+        csv_rows = list(csv.DictReader(f))
+    assert len(csv_rows) == 2 and float(csv_rows[1]["global_step"]) == 64
+
+    assert (run_dir / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = json.loads((run_dir / "eval.json").read_text())["final (deterministic)"]
+    assert summary["task"] == "FrankaReach" and summary["env_steps"] == 64 and summary["episodes"] == 2
+    assert summary["mean_length"] > 0 and 0.0 <= summary["success_rate"] <= 1.0
+    assert "| final (deterministic) | FrankaReach |" in (run_dir / "eval.md").read_text()
+
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["ppo"]["num_iterations"] == 2 and config["ppo"]["value_coef"] == 2.0
+    policy = load_policy(run_dir / "checkpoints" / "iter_000002")
+    assert policy.spec.state_dim == 27 and policy.spec.action_dim == 9
+
+
+def test_command_line_help_and_bad_values(capsys):
+    help_text = build_parser().format_help()
+    assert "--learning-rate" in help_text and "Adam step size" in help_text and "--bootstrap-on-timeout" in help_text
+    with pytest.raises(SystemExit, match="obs_kind"):
+        main(["--obs-kind", "rgb"])
+    with pytest.raises(SystemExit, match="total_steps"):
+        main(["--total-steps", "10"])
