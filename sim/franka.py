@@ -73,8 +73,9 @@ FRANKA = RobotSpec(
     urdf_path=lowpoly_urdf_path(),
     arm_joints=tuple(f"panda_joint{i}" for i in range(1, 8)),
     hand_joints=("panda_finger_joint1", "panda_finger_joint2"),
-    # PixMC's default Franka pose: hand above the table, looking down.
-    home_position=(1.157, -1.066, -0.155, -2.239, -1.841, 1.003, 0.469, 0.035, 0.035),
+    # Hand 0.32 m in front of the base at z = 0.78, pointing 45 degrees down at the table, fingers open. PixMC's
+    # default pose (1.157, -1.066, -0.155, -2.239, -1.841, 1.003, 0.469) points this URDF's hand sideways.
+    home_position=(0.0, -0.791, 0.0, -2.098, 0.0, 2.092, -2.356, 0.035, 0.035),
     camera_link="panda_hand",
     ee_link="panda_grasptarget",
     fingertip_links=("panda_leftfinger_tip", "panda_rightfinger_tip"),

@@ -1,0 +1,200 @@
+"""Scripted experts: inverse kinematics (pybullet.calculateInverseKinematics) turned into delta-joint actions.
+
+    expert = make_expert(env)          # env: an in-process vec env (make_vec_env(cfg, num_workers=1))
+    actions = expert.act(obs)          # (N, A) float32 in [-1, 1]
+
+Each env gets a small controller that reads the env's internals (object, goal and handle poses, the drive
+target) and moves the hand along a straight line, at most `CARTESIAN_STEP` per control step, towards the pose
+its phase asks for: Reach goes to the goal; Pick/Move open, hover above the cube, descend, close, then lift or
+carry; Cabinet hovers in front of the handle with the fingers vertical, advances, closes and pulls.
+Actions servo the drive target to the IK solution: a = (q_ik - target) / (speed_scale * dt * 7.5), clipped.
+"""
+import numpy as np
+import pybullet as pb
+
+from sim.env import ACTION_SCALE, CONTROL_DT, TaskEnv
+from sim.tasks import Cabinet, Move, Pick, Reach
+from sim.vec_env import LocalVecEnv, Observation
+
+CARTESIAN_STEP = 0.01
+"""Metres the hand's commanded position may move per control step (0.6 m/s)."""
+HOVER_HEIGHT = 0.1
+"""Pick/Move: height above the cube's centre from which the hand descends."""
+PRE_GRASP_DISTANCE = 0.1
+"""Cabinet: distance in front of the handle from which the hand advances."""
+POSITION_TOLERANCE = 0.01
+"""Metres within which a phase's waypoint counts as reached."""
+CLOSE_STEPS = 12
+"""Control steps the fingers get to close before lifting or pulling."""
+
+
+def frame_quaternion(approach: np.ndarray, opening: np.ndarray) -> list[float]:
+    """Quaternion (xyzw) of a hand frame whose z axis is `approach` (along the fingers) and whose y axis is
+    `opening` (the direction the fingers open along); both (3,) unit, orthogonal."""
+    z, y = np.asarray(approach, float), np.asarray(opening, float)
+    x = np.cross(y, z)
+    m = np.stack([x, y, z], axis=1)
+    w = np.sqrt(max(0.0, 1 + m[0, 0] + m[1, 1] + m[2, 2])) / 2
+    qx = np.copysign(np.sqrt(max(0.0, 1 + m[0, 0] - m[1, 1] - m[2, 2])) / 2, m[2, 1] - m[1, 2])
+    qy = np.copysign(np.sqrt(max(0.0, 1 - m[0, 0] + m[1, 1] - m[2, 2])) / 2, m[0, 2] - m[2, 0])
+    qz = np.copysign(np.sqrt(max(0.0, 1 - m[0, 0] - m[1, 1] + m[2, 2])) / 2, m[1, 0] - m[0, 1])
+    return [qx, qy, qz, w]
+
+
+class Controller:
+    """One env's scripted policy; `phase` restarts whenever the env starts a new episode."""
+
+    def __init__(self, env: TaskEnv):
+        self.env, self.robot, self.task = env, env.robot, env.task
+        movable = [i for i in range(pb.getNumJoints(self.robot.body, physicsClientId=env.client))
+                   if pb.getJointInfo(self.robot.body, i, physicsClientId=env.client)[2] != pb.JOINT_FIXED]
+        self.ik_columns = [movable.index(j) for j in self.robot.joint_ids]
+        # Null-space IK wants every movable joint: spec joints where known, a wide range elsewhere.
+        order = np.argsort(self.ik_columns)
+        self.ik_lower = list(self.robot.lower[order])
+        self.ik_upper = list(self.robot.upper[order])
+        self.ik_ranges = list((self.robot.upper - self.robot.lower)[order])
+        self.ik_rest = list(np.asarray(env.home)[order])
+        self.n_arm = len(self.robot.arm_ids)
+        self.phase, self.phase_steps = None, 0
+
+    def act(self) -> np.ndarray:
+        if self.env.step_count == 0:
+            self.phase, self.phase_steps = self.first_phase(), 0
+            self.command = self.hand()
+        action = self.phase_action()
+        self.phase_steps += 1
+        return action
+
+    def goto(self, phase: str) -> None:
+        self.phase, self.phase_steps = phase, 0
+
+    def first_phase(self) -> str:
+        raise NotImplementedError
+
+    def phase_action(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def hand(self) -> np.ndarray:
+        return self.robot.link_position(self.robot.ee_link_id)
+
+    def move(self, position, orientation, hand_open: bool) -> tuple[np.ndarray, float]:
+        """Action towards `position`/`orientation` (None: any) of the ee link, and the hand's distance to
+        `position`.
+
+        The commanded position walks towards `position` by at most CARTESIAN_STEP per step; it runs ahead of
+        the hand, which trails it by the PD drive's lag (damping / stiffness = 0.2 s)."""
+        delta = np.asarray(position) - self.command
+        self.command = self.command + delta * min(1.0, CARTESIAN_STEP / max(float(np.linalg.norm(delta)), 1e-9))
+        if orientation is None:  # position only, with the home pose as the null-space preference
+            ik_options = dict(lowerLimits=self.ik_lower, upperLimits=self.ik_upper, jointRanges=self.ik_ranges,
+                              restPoses=self.ik_rest)
+        else:
+            ik_options = dict(targetOrientation=orientation)
+        q = np.array(pb.calculateInverseKinematics(
+            self.robot.body, self.robot.ee_link_id, self.command.tolist(), maxNumIterations=50,
+            residualThreshold=1e-4, physicsClientId=self.env.client, **ik_options))[self.ik_columns]
+        q[self.n_arm:] = self.robot.upper[self.n_arm:] if hand_open else self.robot.lower[self.n_arm:]
+        step = self.robot.speed_scale * CONTROL_DT * ACTION_SCALE
+        distance = float(np.linalg.norm(np.asarray(position) - self.hand()))
+        return np.clip((q - self.robot.target) / step, -1.0, 1.0), distance
+
+
+DOWN = np.array([0.0, 0.0, -1.0])
+
+
+class ReachController(Controller):
+    """Position-only IK: goals at the edge of the workspace are out of reach with a fixed hand orientation."""
+
+    def first_phase(self):
+        return "reach"
+
+    def phase_action(self):
+        return self.move(self.task.goal, None, hand_open=True)[0]
+
+
+class PickController(Controller):
+    """open+hover -> descend -> close -> lift (Pick: to the goal height; Move: to the goal)."""
+
+    def first_phase(self):
+        return "hover"
+
+    def grasp_orientation(self) -> list[float]:
+        _, q = pb.getBasePositionAndOrientation(self.task.object, physicsClientId=self.env.client)
+        yaw = pb.getEulerFromQuaternion(q)[2] % (np.pi / 2)  # a cube face normal, within 90 degrees
+        opening = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        return frame_quaternion(DOWN, opening)
+
+    def lift_target(self, obj: np.ndarray) -> np.ndarray:
+        """Where the hand must go for the cube to reach the goal."""
+        goal = self.task.goal if isinstance(self.task, Move) else np.array([obj[0], obj[1], self.task.goal_height])
+        return self.hand() + (goal - obj)
+
+    def phase_action(self):
+        obj = self.task.object_position()
+        if self.phase in ("hover", "descend"):
+            self.orientation = self.grasp_orientation()
+        if self.phase == "hover":
+            action, d = self.move(obj + [0, 0, HOVER_HEIGHT], self.orientation, hand_open=True)
+            if d < POSITION_TOLERANCE:
+                self.goto("descend")
+        elif self.phase == "descend":
+            action, d = self.move(obj, self.orientation, hand_open=True)
+            if d < POSITION_TOLERANCE / 2:
+                self.goto("close")
+        elif self.phase == "close":
+            action, _ = self.move(obj, self.orientation, hand_open=False)
+            if self.phase_steps >= CLOSE_STEPS:
+                self.goto("lift")
+        else:
+            action, _ = self.move(self.lift_target(obj), self.orientation, hand_open=False)
+            if obj[2] < self.task.object_z_init + 0.005 and self.phase_steps > 30:
+                self.goto("hover")  # the cube slipped back onto the table: try again
+        return action
+
+
+class CabinetController(Controller):
+    """hover in front of the handle -> advance -> close -> pull."""
+    # Fingers straddle the horizontal handle: hand pointing at the cabinet (-x), opening vertical.
+    ORIENTATION = frame_quaternion(np.array([-1.0, 0, 0]), np.array([0, 0, 1.0]))
+
+    def first_phase(self):
+        return "hover"
+
+    def phase_action(self):
+        handle = self.task.handle()
+        if self.phase == "hover":
+            action, d = self.move(handle + [PRE_GRASP_DISTANCE, 0, 0], self.ORIENTATION, hand_open=True)
+            if d < POSITION_TOLERANCE:
+                self.goto("advance")
+        elif self.phase == "advance":
+            action, d = self.move(handle, self.ORIENTATION, hand_open=True)
+            if d < POSITION_TOLERANCE / 2:
+                self.goto("close")
+        elif self.phase == "close":
+            action, _ = self.move(handle, self.ORIENTATION, hand_open=False)
+            if self.phase_steps >= CLOSE_STEPS:
+                self.goto("pull")
+        else:
+            target = handle + [min(0.05, self.task.travel + 0.02 - self.task.opening()), 0, 0]
+            action, _ = self.move(target, self.ORIENTATION, hand_open=False)
+        return action
+
+
+CONTROLLERS = {Reach: ReachController, Pick: PickController, Move: PickController, Cabinet: CabinetController}
+
+
+class Expert:
+    def __init__(self, env: LocalVecEnv):
+        if not isinstance(env, LocalVecEnv):
+            raise TypeError("make_expert needs an in-process env (make_vec_env(cfg, num_workers=1)), "
+                            f"got {type(env).__name__}")
+        self.controllers = [CONTROLLERS[type(e.task)](e) for e in env.envs]
+
+    def act(self, obs: Observation) -> np.ndarray:
+        """Actions (N, A) float32 for the envs' current states (obs is accepted for the policy-like API)."""
+        return np.stack([c.act() for c in self.controllers]).astype(np.float32)
+
+
+def make_expert(env: LocalVecEnv) -> Expert:
+    return Expert(env)
