@@ -3,17 +3,13 @@
 The payload is safetensors (tensors only: nothing is unpickled) and the config is JSON. An HMAC-SHA256 with
 a key shared by the run's processes covers the version, format, config and payload, so a receiver loads only
 weights the learner made, and by refusing versions that are not newer than the one it holds, never goes
-back to an older policy replayed to it. The key comes from the deploy configuration: PRECONTROL_WEIGHTS_KEY
-(hex) or PRECONTROL_WEIGHTS_KEY_FILE (a file holding the hex key; the supervisor writes one per run).
+back to an older policy replayed to it. The key: msgs_py/weights_key.py.
 """
 import hashlib
 import hmac
 import json
-import os
-import secrets
 import struct
 from dataclasses import dataclass
-from pathlib import Path
 
 import safetensors.torch
 import torch
@@ -21,10 +17,7 @@ from std_msgs.msg import Header
 
 from precontrol_interfaces.msg import PolicyWeights
 
-KEY_ENV = "PRECONTROL_WEIGHTS_KEY"
-KEY_FILE_ENV = "PRECONTROL_WEIGHTS_KEY_FILE"
 FORMAT = "safetensors"
-MIN_KEY_BYTES = 16
 SIGNATURE_DOMAIN = b"precontrol-policy-weights-v1\0"
 
 
@@ -37,38 +30,6 @@ class VerifiedWeights:
     version: int
     config: dict
     state_dict: dict[str, torch.Tensor]
-
-
-def new_weights_key() -> bytes:
-    return secrets.token_bytes(32)
-
-
-def write_key_file(path: Path, key: bytes) -> None:
-    """Write the key as hex, readable by the owner only."""
-    path = Path(path)
-    path.touch(mode=0o600, exist_ok=True)
-    path.chmod(0o600)
-    path.write_text(key.hex() + "\n")
-
-
-def _parse_key(text: str, where: str) -> bytes:
-    try:
-        key = bytes.fromhex(text.strip())
-    except ValueError as error:
-        raise ValueError(f"weights key from {where} is not hex: {error}") from None
-    if len(key) < MIN_KEY_BYTES:
-        raise ValueError(f"weights key from {where} has {len(key)} bytes, needs at least {MIN_KEY_BYTES}")
-    return key
-
-
-def load_weights_key(environ: dict[str, str] = os.environ) -> bytes:
-    """The run's weights key from PRECONTROL_WEIGHTS_KEY or PRECONTROL_WEIGHTS_KEY_FILE (in that order)."""
-    if environ.get(KEY_ENV):
-        return _parse_key(environ[KEY_ENV], KEY_ENV)
-    if environ.get(KEY_FILE_ENV):
-        path = Path(environ[KEY_FILE_ENV])
-        return _parse_key(path.read_text(), str(path))
-    raise ValueError(f"no weights key: set {KEY_ENV} (hex) or {KEY_FILE_ENV} (path to a hex key file)")
 
 
 def _signature(key: bytes, version: int, format_: str, config: str, payload: bytes) -> bytes:

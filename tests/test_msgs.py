@@ -15,8 +15,8 @@ from msgs_py.rollout import Rollout, read_rollout, rollout_msg
 from msgs_py.steps import (EnvStepArrays, action_batch_msg, embedding_batch_msg, embedding_msg, env_step_msg,
                            image_batch_msg, read_action_batch, read_embedding, read_embedding_batch,
                            read_env_step, read_image_batch)
-from msgs_py.weights import (KEY_ENV, KEY_FILE_ENV, WeightsRejected, load_weights_key, new_weights_key,
-                             pack_weights, verify_weights, write_key_file)
+from msgs_py.weights import WeightsRejected, pack_weights, verify_weights
+from msgs_py.weights_key import KEY_ENV, KEY_FILE_ENV, load_weights_key, new_weights_key, write_key_file
 
 rng = np.random.default_rng(0)
 

@@ -1,0 +1,149 @@
+"""What a run is: the declarative run configuration (a JSON or TOML file) and the processes it implies.
+
+    task = "FrankaReach"
+    num_sim_nodes = 2
+    envs_per_sim_node = 8
+    [learner]              # ROS parameters of the learner node (fields of learner.ppo.PPOConfig, ...)
+    learning_rate = 5e-4
+    [restart]
+    max_restarts = 3
+
+Every field below has one default, so an empty file is a valid run.
+"""
+import dataclasses
+import json
+import sys
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class RestartPolicy:
+    max_restarts: int = 5
+    """restarts of one process before the supervisor gives up and stops the run"""
+    backoff_s: float = 1.0
+    """delay before the first restart; doubles with each further restart"""
+    max_backoff_s: float = 30.0
+    """the longest delay between restarts"""
+    stable_after_s: float = 60.0
+    """a process that ran this long before it crashed restarts after backoff_s again"""
+
+
+@dataclass
+class RunConfig:
+    name: str = ""
+    """run directory name under runs_dir; "" = <UTC time>-<task>"""
+    runs_dir: str = "runs"
+    """where run directories go, relative to the repository root unless absolute"""
+    task: str = "FrankaReach"
+    """sim task (sim.TASKS)"""
+    obs_kind: str = "pixels"
+    """"pixels" (camera -> frozen encoder -> embedding + proprio) or "oracle" (state vector, no encoder)"""
+    num_sim_nodes: int = 1
+    """sim node processes; each has its own encoder and actor, in namespace /sim<k>"""
+    envs_per_sim_node: int = 8
+    """vectorised envs inside one sim node"""
+    image_size: int = 224
+    """camera image side in pixels (pixels only)"""
+    encoder: str = "default"
+    """encoder name or checkpoint path (learner.encoder.load_encoder)"""
+    seed: int = 0
+    """base seed; sim node k uses seed + k"""
+    learner: dict[str, Any] = field(default_factory=dict)
+    """ROS parameters passed to the learner node (its PPO settings and the like)"""
+    recorder: bool = False
+    """start the recorder node (MCAP of the run's topics into the run directory)"""
+    graph: bool = True
+    """start the actor-learner graph (sim, encoder, actor, learner, recorder); false: only `processes`"""
+    processes: dict[str, list[str]] = field(default_factory=dict)
+    """extra processes, name -> argv ("{python}" is this Python); a graph process of the same name is replaced"""
+    domain_id: int = -1
+    """ROS_DOMAIN_ID (0-101); -1 = random 1-101 per run. Multi-machine runs need the same fixed value"""
+    discovery_range: str = "LOCALHOST"
+    """ROS_AUTOMATIC_DISCOVERY_RANGE; LOCALHOST keeps discovery on this machine"""
+    static_peers: list[str] = field(default_factory=list)
+    """ROS_STATIC_PEERS: addresses of the other machines of a multi-machine run"""
+    weights_key_file: str = ""
+    """hex key that signs policy weights; "" = a new key in the run directory. Multi-machine: the same file"""
+    stop_timeout_s: float = 5.0
+    """on stop, how long processes get after SIGINT before SIGTERM (and as long again before SIGKILL)"""
+    restart: RestartPolicy = field(default_factory=RestartPolicy)
+
+    def __post_init__(self):
+        if self.obs_kind not in ("pixels", "oracle"):
+            raise ValueError(f"obs_kind must be 'pixels' or 'oracle', got {self.obs_kind!r}")
+        if not -1 <= self.domain_id <= 101:
+            raise ValueError(f"domain_id must be -1 (random) or 0-101, got {self.domain_id}")
+        if self.num_sim_nodes < 0 or self.envs_per_sim_node < 1:
+            raise ValueError("num_sim_nodes must be >= 0 and envs_per_sim_node >= 1")
+
+
+def load_run_config(path: Path) -> RunConfig:
+    """RunConfig from a .json or .toml file; unknown keys are an error (a typo must not pass silently)."""
+    path = Path(path)
+    if path.suffix == ".toml":
+        data = tomllib.loads(path.read_text())
+    elif path.suffix == ".json":
+        data = json.loads(path.read_text())
+    else:
+        raise ValueError(f"run config must be .json or .toml, got {path}")
+    return run_config_from_dict(data)
+
+
+def run_config_from_dict(data: dict[str, Any]) -> RunConfig:
+    known = {f.name for f in dataclasses.fields(RunConfig)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"unknown run config keys {unknown}; known: {sorted(known)}")
+    restart = data.get("restart", {})
+    restart_known = {f.name for f in dataclasses.fields(RestartPolicy)}
+    if set(restart) - restart_known:
+        raise ValueError(f"unknown restart keys {sorted(set(restart) - restart_known)}")
+    return RunConfig(**{**data, "restart": RestartPolicy(**restart)})
+
+
+def role_of(process_name: str) -> str:
+    """The role of a process: its name without the trailing index (sim3 -> sim)."""
+    return process_name.rstrip("0123456789") or process_name
+
+
+def ros_parameter(name: str, value: Any) -> list[str]:
+    # JSON is valid YAML, which is how rcl parses `-p` values: strings stay strings, lists stay lists.
+    return ["-p", f"{name}:={json.dumps(value)}"]
+
+
+def _node(module: str, name: str, namespace: str, parameters: dict[str, Any]) -> list[str]:
+    argv = [sys.executable, "-m", f"nodes.{module}", "--ros-args", "-r", f"__node:={name}"]
+    if namespace:
+        argv += ["-r", f"__ns:={namespace}"]
+    for key, value in parameters.items():
+        argv += ros_parameter(key, value)
+    return argv
+
+
+def run_processes(config: RunConfig) -> dict[str, list[str]]:
+    """Process name -> argv for the whole run (all machines). The node parameters are the contract with
+    the role modules (DESIGN.md, "deploy/")."""
+    processes = {}
+    if config.graph:
+        pixels = config.obs_kind == "pixels"
+        for k in range(config.num_sim_nodes):
+            namespace = f"/sim{k}"
+            processes[f"sim{k}"] = _node("sim_node", "sim", namespace, {
+                "task": config.task, "num_envs": config.envs_per_sim_node,
+                "image_size": config.image_size if pixels else 0, "seed": config.seed + k})
+            if pixels:
+                processes[f"encoder{k}"] = _node("encoder_node", "encoder", namespace, {"encoder": config.encoder})
+            processes[f"actor{k}"] = _node("actor_node", "actor", namespace, {
+                "actor_id": f"actor{k}", "obs_kind": config.obs_kind})
+        processes["learner"] = _node("learner_node", "learner", "", {
+            "task": config.task, "obs_kind": config.obs_kind, **config.learner})
+        if config.recorder:
+            processes["recorder"] = _node("recorder_node", "recorder", "", {})
+    for name, argv in config.processes.items():
+        processes[name] = [sys.executable if arg == "{python}" else arg for arg in argv]
+    return processes

@@ -1,0 +1,209 @@
+"""Starts each process of a run with the run's ROS environment, restarts crashed ones, stops all cleanly.
+
+    python -m deploy.supervisor --config run.toml                  # the whole run on this machine
+    python -m deploy.supervisor --config run.toml --only sim       # only role "sim" (sim0, sim1, ...) here
+    python -m deploy.supervisor --config run.toml --dry-run        # print the process table and exit
+
+A run lives in one directory (runs/<name>/): config.json (the resolved configuration), weights.key,
+logs/<process>.log (stdout and stderr of every start), ros_log/ (ROS_LOG_DIR), metrics/, and events.jsonl
+(one JSON line per start, exit, restart, give-up and stop). Ctrl-C or SIGTERM stops the processes: SIGINT,
+then SIGTERM after stop_timeout_s, then SIGKILL after as long again. A process that exits 0 is done; one that
+fails restarts with exponential backoff, and after restart.max_restarts failures the supervisor stops the run
+and exits 1.
+"""
+import argparse
+import dataclasses
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+from deploy.config import REPO, RestartPolicy, RunConfig, load_run_config, role_of, run_processes
+from msgs_py.weights_key import KEY_FILE_ENV, new_weights_key, write_key_file
+
+POLL_S = 0.05
+
+
+@dataclass
+class Process:
+    """One supervised process and its restart state."""
+
+    name: str
+    argv: list[str]
+    popen: subprocess.Popen | None = None
+    started_at: float = 0.0
+    restarts: int = 0
+    backoff_s: float = 0.0
+    restart_at: float | None = None
+    finished: bool = False
+
+
+def make_run_dir(config: RunConfig, run_dir: Path | None = None) -> Path:
+    """Create the run directory with its config copy and weights key; returns its path."""
+    if run_dir is None:
+        name = config.name or f"{datetime.now(timezone.utc):%Y%m%d-%H%M%S}-{config.task}"
+        run_dir = Path(config.runs_dir if Path(config.runs_dir).is_absolute() else REPO / config.runs_dir) / name
+    run_dir = Path(run_dir)
+    for sub in ("logs", "ros_log", "metrics"):
+        (run_dir / sub).mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2) + "\n")
+    if not config.weights_key_file and not (run_dir / "weights.key").exists():
+        write_key_file(run_dir / "weights.key", new_weights_key())
+    return run_dir
+
+
+def run_environment(config: RunConfig, run_dir: Path, domain_id: int) -> dict[str, str]:
+    """The environment every process of the run gets."""
+    env = dict(os.environ)
+    # The ROS wheels' bootstrapper re-executes Python with its library path unless this flag is set; a child
+    # must run it for its own interpreter rather than trust the parent's.
+    env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)
+    env.pop("ROS_STATIC_PEERS", None)
+    env.update({
+        "ROS_AUTOMATIC_DISCOVERY_RANGE": config.discovery_range,
+        "ROS_DOMAIN_ID": str(domain_id),
+        "ROS_LOG_DIR": str(run_dir / "ros_log"),
+        "AMENT_PREFIX_PATH": sys.prefix,
+        "RMW_IMPLEMENTATION": env.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp"),
+        "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")])),
+        "PYTHONUNBUFFERED": "1",
+        "OMP_WAIT_POLICY": env.get("OMP_WAIT_POLICY", "PASSIVE"),
+        "PRECONTROL_RUN_DIR": str(run_dir),
+        KEY_FILE_ENV: config.weights_key_file or str(run_dir / "weights.key"),
+    })
+    if config.static_peers:
+        env["ROS_STATIC_PEERS"] = ";".join(config.static_peers)
+    return env
+
+
+class Supervisor:
+    def __init__(self, processes: dict[str, list[str]], run_dir: Path, env: dict[str, str],
+                 restart: RestartPolicy, stop_timeout_s: float):
+        self.processes = [Process(name, argv) for name, argv in processes.items()]
+        self.run_dir, self.env, self.restart, self.stop_timeout_s = run_dir, env, restart, stop_timeout_s
+        self.stop_requested = False
+
+    def event(self, event: str, process: Process | None = None, **details) -> None:
+        record = {"time": round(time.time(), 3), "event": event, **({"process": process.name} if process else {}),
+                  **details}
+        with open(self.run_dir / "events.jsonl", "a") as events:
+            events.write(json.dumps(record) + "\n")
+        print(f"[supervisor] {event} {process.name if process else ''} "
+              f"{' '.join(f'{k}={v}' for k, v in details.items())}", flush=True)
+
+    def start(self, process: Process) -> None:
+        with open(self.run_dir / "logs" / f"{process.name}.log", "ab") as log:
+            log.write(f"--- start {datetime.now(timezone.utc).isoformat()}: {' '.join(process.argv)}\n".encode())
+            log.flush()
+            # Own session: a terminal's Ctrl-C reaches the supervisor only, which stops children in order,
+            # and signals to the process group also reach a node's own worker processes.
+            process.popen = subprocess.Popen(process.argv, cwd=REPO, env=self.env, stdout=log,
+                                             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                             start_new_session=True)
+        process.started_at, process.restart_at = time.monotonic(), None
+        self.event("start", process, pid=process.popen.pid)
+
+    def on_exit(self, process: Process, returncode: int) -> bool:
+        """Book an exited process; False when it has failed too often and the run must stop."""
+        ran_s = time.monotonic() - process.started_at
+        self.event("exit", process, returncode=returncode, ran_s=round(ran_s, 2))
+        process.popen = None
+        if returncode < 0:
+            # A killed Fast DDS participant leaves its shared-memory segments behind.
+            subprocess.run([str(Path(sys.prefix) / "bin" / "fastdds"), "shm", "clean"], capture_output=True)
+        if returncode == 0:
+            process.finished = True
+            return True
+        if process.restarts >= self.restart.max_restarts:
+            self.event("give_up", process, restarts=process.restarts)
+            return False
+        if ran_s >= self.restart.stable_after_s or process.backoff_s == 0.0:
+            process.backoff_s = self.restart.backoff_s
+        else:
+            process.backoff_s = min(2 * process.backoff_s, self.restart.max_backoff_s)
+        process.restarts += 1
+        process.restart_at = time.monotonic() + process.backoff_s
+        self.event("restart_scheduled", process, delay_s=process.backoff_s, restart=process.restarts)
+        return True
+
+    def run(self) -> int:
+        """Supervise until stopped (0), all processes finished (0) or one gave up (1)."""
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self.request_stop)
+        for process in self.processes:
+            self.start(process)
+        healthy = True
+        while not self.stop_requested and healthy:
+            now = time.monotonic()
+            for process in self.processes:
+                if process.popen is not None and process.popen.poll() is not None:
+                    healthy = self.on_exit(process, process.popen.returncode) and healthy
+                elif process.restart_at is not None and now >= process.restart_at:
+                    self.start(process)
+            if all(process.finished for process in self.processes):
+                break
+            time.sleep(POLL_S)
+        self.stop_all("signal" if self.stop_requested else "end")
+        return 0 if healthy else 1
+
+    def request_stop(self, signum, frame) -> None:
+        self.stop_requested = True
+
+    def stop_all(self, reason: str) -> None:
+        running = [p for p in self.processes if p.popen is not None and p.popen.poll() is None]
+        self.event("stop", reason=reason, running=[p.name for p in running])
+        for sig, timeout_s in ((signal.SIGINT, self.stop_timeout_s), (signal.SIGTERM, self.stop_timeout_s),
+                               (signal.SIGKILL, self.stop_timeout_s)):
+            for process in running:
+                try:
+                    os.killpg(process.popen.pid, sig)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline and any(p.popen.poll() is None for p in running):
+                time.sleep(POLL_S)
+            for process in [p for p in running if p.popen.poll() is not None]:
+                self.event("stopped", process, signal=sig.name, returncode=process.popen.returncode)
+            running = [p for p in running if p.popen.poll() is None]
+            if not running:
+                return
+
+
+def select(processes: dict[str, list[str]], only: list[str]) -> dict[str, list[str]]:
+    """The processes named in `only`, by process name (sim1) or role (sim); all when `only` is empty."""
+    if not only:
+        return processes
+    chosen = {name: argv for name, argv in processes.items() if name in only or role_of(name) in only}
+    if not chosen:
+        raise SystemExit(f"--only {only} matches no process; processes: {sorted(processes)}")
+    return chosen
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Run precontrol's processes under supervision.")
+    parser.add_argument("--config", type=Path, required=True, help="run configuration (.json or .toml)")
+    parser.add_argument("--only", nargs="+", default=[], metavar="ROLE",
+                        help="start only these roles or process names (one machine of a multi-machine run)")
+    parser.add_argument("--run-dir", type=Path, help="run directory (default: <runs_dir>/<name>)")
+    parser.add_argument("--dry-run", action="store_true", help="print the processes and the environment, start none")
+    args = parser.parse_args(argv)
+    config = load_run_config(args.config)
+    processes = select(run_processes(config), args.only)
+    domain_id = config.domain_id if config.domain_id >= 0 else random.randint(1, 101)
+    if args.dry_run:
+        print(json.dumps({"domain_id": domain_id, "processes": processes}, indent=2))
+        return 0
+    run_dir = make_run_dir(dataclasses.replace(config, domain_id=domain_id), args.run_dir)
+    env = run_environment(config, run_dir, domain_id)
+    print(f"[supervisor] run directory {run_dir}, ROS_DOMAIN_ID={domain_id}", flush=True)
+    return Supervisor(processes, run_dir, env, config.restart, config.stop_timeout_s).run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
