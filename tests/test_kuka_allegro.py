@@ -1,0 +1,201 @@
+"""The Kuka iiwa + Allegro-style hand model: one URDF body, real Allegro ranges, PD tracking at the spec's
+gains, a power grasp of a 5 cm cube, and cheap wrist rendering. Real PyBullet, in PixMC's scene layout
+(robot at (1, 0, 0) facing -x, table top at z = 0.4) and with the tasks' own drive (sim.robot.Robot)."""
+import math
+import time
+from pathlib import Path
+
+import matplotlib.image
+import numpy as np
+import pybullet as pb
+import pytest
+
+from sim import kuka_allegro, scene
+from sim.camera import WristCamera
+from sim.kuka_allegro import KUKA_ALLEGRO, hand_posture
+from sim.robot import Robot
+
+FRAMES_DIR = Path("/tmp/kuka_frames")
+CONTROL_SUBSTEPS = 4
+ROBOT_BASE, ROBOT_YAW = (1.0, 0.0, 0.0), math.pi
+
+# The Allegro Hand v4 (right) joint ranges SimLab publishes (allegro_hand_description_right.urdf), radians;
+# typed here independently of sim/kuka_allegro.py.
+ALLEGRO_FINGER_RANGES = ((-0.47, 0.47), (-0.196, 1.61), (-0.174, 1.709), (-0.227, 1.618))
+ALLEGRO_THUMB_RANGES = ((0.263, 1.396), (-0.105, 1.163), (-0.189, 1.644), (-0.162, 1.719))
+
+
+@pytest.fixture
+def client():
+    """A world like the tasks': 240 Hz, zero gravity (the robot ignores gravity, as in PixMC), floor."""
+    c = scene.new_client()
+    scene.add_floor(c)
+    yield c
+    pb.disconnect(c)
+
+
+@pytest.fixture
+def robot(client):
+    r = Robot(client, KUKA_ALLEGRO, ROBOT_BASE, ROBOT_YAW)
+    r.reset(np.array(KUKA_ALLEGRO.home_position))
+    return r
+
+
+def control_step(robot: Robot, target) -> None:
+    """One 60 Hz control step the way the tasks run it: set the target, 4 substeps of the arm PD."""
+    robot.target = np.array(target, dtype=np.float64)
+    robot._command_hand()
+    for _ in range(CONTROL_SUBSTEPS):
+        robot.apply_arm_pd()
+        pb.stepSimulation(physicsClientId=robot.client)
+
+
+def finger_of(robot: Robot, link_id: int) -> str:
+    name = next(n for n, i in robot.link_ids.items() if i == link_id)
+    return name.split("_")[0]
+
+
+def test_committed_urdf_is_the_generated_one():
+    assert Path(KUKA_ALLEGRO.urdf_path).read_text() == kuka_allegro.build_urdf(), \
+        "sim/assets/kuka_allegro/kuka_allegro.urdf is stale: run python -m sim.kuka_allegro"
+
+
+def test_urdf_loads_as_one_body_with_the_spec_joints_in_order(client):
+    body = pb.loadURDF(KUKA_ALLEGRO.urdf_path, useFixedBase=True, physicsClientId=client)
+    assert pb.getNumBodies(physicsClientId=client) == 2  # the floor and the robot: arm and hand are one body
+    infos = [pb.getJointInfo(body, j, physicsClientId=client) for j in range(pb.getNumJoints(body, physicsClientId=client))]
+    movable = [info for info in infos if info[2] != pb.JOINT_FIXED]
+    assert len(movable) == 23
+    assert tuple(info[1].decode() for info in movable) == KUKA_ALLEGRO.joints
+    assert all(info[2] == pb.JOINT_REVOLUTE for info in movable)
+    for info in movable:
+        lower, upper, effort = info[8], info[9], info[10]
+        assert math.isfinite(lower) and math.isfinite(upper) and lower < upper, info[1]
+        assert effort > 0, info[1]
+    # Primitives only: no mesh to resolve, and few triangles for the TinyRenderer.
+    shapes = pb.getVisualShapeData(body, physicsClientId=client)
+    assert shapes and all(s[2] != pb.GEOM_MESH for s in shapes)
+
+
+def test_hand_joint_limits_are_within_the_real_allegro_ranges(robot):
+    n_arm = len(KUKA_ALLEGRO.arm_joints)
+    ranges = ALLEGRO_FINGER_RANGES * 3 + ALLEGRO_THUMB_RANGES
+    for name, lower, upper, (real_lower, real_upper) in zip(
+            KUKA_ALLEGRO.hand_joints, robot.lower[n_arm:], robot.upper[n_arm:], ranges):
+        assert real_lower - 1e-9 <= lower < upper <= real_upper + 1e-9, name
+
+
+def test_marker_links_exist_and_the_home_view_looks_down_at_the_table(robot):
+    for link in (KUKA_ALLEGRO.camera_link, KUKA_ALLEGRO.ee_link) + KUKA_ALLEGRO.fingertip_links:
+        assert link in robot.link_ids
+    assert len(KUKA_ALLEGRO.fingertip_links) == 4
+    position, orientation = robot.link_pose(robot.camera_link_id)
+    rotation = np.array(pb.getMatrixFromQuaternion(orientation)).reshape(3, 3)
+    view = rotation @ np.array(KUKA_ALLEGRO.camera_forward)
+    assert view[2] < -0.7  # mostly downwards
+    # The hand is above the table (x in 0.2..0.8, top at 0.4), in front of the base (which faces -x).
+    grasp = robot.link_position(robot.ee_link_id)
+    assert 0.2 < grasp[0] < 0.8 and abs(grasp[1]) < 0.05 and 0.5 < grasp[2] < 0.8
+    assert 0.2 < position[0] < 0.8 and position[2] > grasp[2] - 0.1
+
+
+def test_hand_posture_goes_from_the_home_hand_to_a_closed_grasp_within_limits(robot):
+    n_arm = len(KUKA_ALLEGRO.arm_joints)
+    assert hand_posture(0.0) == KUKA_ALLEGRO.home_position[n_arm:]
+    assert hand_posture(-1.0) == hand_posture(0.0) and hand_posture(2.0) == hand_posture(1.0)
+    distances = []
+    for closure in (0.0, 0.5, 1.0):
+        posture = np.array(hand_posture(closure))
+        assert posture.shape == (16,)
+        assert np.all(posture >= robot.lower[n_arm:]) and np.all(posture <= robot.upper[n_arm:])
+        for j, q in zip(robot.hand_ids, posture):
+            pb.resetJointState(robot.body, j, float(q), physicsClientId=robot.client)
+        grasp = robot.link_position(robot.ee_link_id)
+        distances.append([np.linalg.norm(robot.link_position(i) - grasp) for i in robot.fingertip_link_ids])
+    distances = np.array(distances)
+    assert np.all(distances[1] < distances[0]) and np.all(distances[2] < distances[1])
+    assert np.all(distances[2] < 0.06)  # closed: every fingertip wraps close to the grasp point
+
+
+def test_pd_at_the_spec_gains_holds_home_and_tracks_an_arm_step(robot):
+    home = np.array(KUKA_ALLEGRO.home_position)
+    for _ in range(60):
+        control_step(robot, home)
+    q, _ = robot.joint_state()
+    assert np.abs(q - home).max() < 0.01
+
+    step = 0.3
+    target = home.copy()
+    target[3] += step  # the elbow: it moves the forearm and the hand, the most inertia after the shoulder
+    error = []
+    for _ in range(60):
+        control_step(robot, target)
+        q, _ = robot.joint_state()
+        error.append(q[3] - target[3])
+    error = np.array(error)
+    assert abs(error[11]) < 0.3 * step  # 70% of the way after 12 control steps (0.2 s)
+    assert abs(error[-1]) < 0.01  # settled after 1 s
+    assert error.max() < 0.1 * step  # overshoot under 10%
+    others = np.delete(np.abs(q - target), 3)
+    assert others.max() < 0.01  # the other joints hold despite the coupling
+
+
+def test_closing_the_hand_grasps_a_5cm_cube_with_at_least_3_fingers(client, robot):
+    palm = robot.link_ids[kuka_allegro.PALM_LINK]
+    palm_position, palm_orientation = robot.link_pose(palm)
+    cube_position = robot.link_position(robot.ee_link_id)
+    cube_mass = 0.1
+    cube = scene.add_box(client, (0.05, 0.05, 0.05), cube_position, (0.9, 0.1, 0.1, 1), mass=cube_mass)
+    pb.resetBasePositionAndOrientation(cube, cube_position, palm_orientation, physicsClientId=client)
+    home = np.array(KUKA_ALLEGRO.home_position)
+    n_arm = len(KUKA_ALLEGRO.arm_joints)
+    for k in range(90):  # close over 1 s, then hold 0.5 s
+        target = home.copy()
+        target[n_arm:] = hand_posture(min(1.0, k / 60))
+        control_step(robot, target)
+    touching = {finger_of(robot, c[3]) for c in pb.getContactPoints(robot.body, cube, physicsClientId=client)}
+    fingers = touching & set(kuka_allegro.FINGERS)
+    assert len(fingers) >= 3, touching
+    assert "thumb" in fingers  # a grasp needs the opposing thumb
+    # Now the cube gets its weight (the world has no gravity): the grasp must hold it for 1 s.
+    held_at = scene.body_position(client, cube)
+    for _ in range(60):
+        robot.target = target
+        for _ in range(CONTROL_SUBSTEPS):
+            scene.apply_weight(client, cube, cube_mass)
+            robot.apply_arm_pd()
+            pb.stepSimulation(physicsClientId=client)
+    assert np.linalg.norm(scene.body_position(client, cube) - held_at) < 0.02
+
+
+def save_png(path: Path, image: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    matplotlib.image.imsave(path, image)
+
+
+def test_wrist_view_shows_the_table_and_renders_fast(client, robot):
+    table = scene.add_table(client)
+    scene.add_box(client, (0.05, 0.05, 0.05), (0.5, 0.0, 0.425), (0.9, 0.1, 0.1, 1))
+    image = WristCamera(client, robot, 128).render()
+    save_png(FRAMES_DIR / "wrist_128.png", image)
+    # The table's colour fills a good part of the view: the camera looks down at it.
+    table_rgb = np.array(pb.getVisualShapeData(table, physicsClientId=client)[0][7][:3]) * 255
+    near_table = np.abs(image.astype(float) - table_rgb).max(axis=2) < 60
+    assert near_table.mean() > 0.3
+
+    view = pb.computeViewMatrixFromYawPitchRoll((0.6, 0.0, 0.55), 1.4, 125, -25, 0, 2)
+    projection = pb.computeProjectionMatrixFOV(60, 4 / 3, 0.05, 6)
+    rgba = pb.getCameraImage(480, 360, view, projection, shadow=0, renderer=pb.ER_TINY_RENDERER,
+                             physicsClientId=client)[2]
+    save_png(FRAMES_DIR / "third_person.png", np.asarray(rgba, dtype=np.uint8).reshape(360, 480, 4)[:, :, :3])
+
+    camera = WristCamera(client, robot, 64)
+    camera.render()
+    rates = []
+    for _ in range(3):  # best of 3: the machine is shared
+        start = time.perf_counter()
+        for _ in range(40):
+            camera.render()
+        rates.append(40 / (time.perf_counter() - start))
+    print(f"\nKuka wrist view 64x64 TinyRenderer: {max(rates):.0f} fps (best of 3 x 40 frames)")
+    assert max(rates) >= 150
