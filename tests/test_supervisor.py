@@ -178,3 +178,20 @@ def test_config_rejects_unknown_keys(tmp_path):
     (tmp_path / "run.toml").write_text('task = "FrankaPick"\n[restart]\nmax_restarts = 1\n[learner]\nnum_epochs = 5\n')
     config = load_run_config(tmp_path / "run.toml")
     assert (config.task, config.restart.max_restarts, config.learner) == ("FrankaPick", 1, {"num_epochs": 5})
+
+
+def test_backoff_doubles_caps_and_resets_after_a_stable_run(tmp_path):
+    from deploy.config import RestartPolicy
+    from deploy.supervisor import Process, Supervisor
+    supervisor = Supervisor({}, tmp_path, {}, RestartPolicy(max_restarts=10, backoff_s=1.0, max_backoff_s=3.0,
+                                                            stable_after_s=60.0), stop_timeout_s=1.0)
+    process = Process("sim0", ["true"])
+    delays = []
+    for ran_s in (1, 1, 1, 1, 100, 1):
+        process.started_at = time.monotonic() - ran_s
+        assert supervisor.on_exit(process, 1)
+        delays.append(process.backoff_s)
+    assert delays == [1.0, 2.0, 3.0, 3.0, 1.0, 2.0]
+    process.restarts = 10
+    assert not supervisor.on_exit(process, 1), "restart limit not enforced"
+    assert supervisor.on_exit(process, 0) and process.finished
