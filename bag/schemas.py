@@ -4,6 +4,7 @@ rosbag2 stores each type's own .msg text followed by every type it depends on, e
 line of 80 '=' and `MSG: pkg/Type`; readers such as rosbags and Foxglove parse that text to decode CDR.
 """
 import functools
+import importlib
 import os
 import sys
 from pathlib import Path
@@ -76,3 +77,9 @@ def full_definition(type_name: str) -> str:
         parts.append(f"{SEPARATOR}\nMSG: {dep}\n{text}")
         pending.extend(field_types(text, split_type(dep)[0])[::-1])
     return "\n".join(p.rstrip("\n") for p in parts) + "\n"
+
+
+def message_class(type_name: str):
+    """The installed Python class of 'pkg/msg/Type' (rclpy needs it for type support, even for raw bytes)."""
+    pkg, kind, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)

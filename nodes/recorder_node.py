@@ -14,7 +14,6 @@ the message info rclpy passes to a two-argument callback.
 SIGINT/SIGTERM close the bag (summary, metadata.yaml); after SIGKILL run `precontrol-bag recover`.
 """
 import collections
-import importlib
 import time
 from dataclasses import dataclass, field, fields
 
@@ -25,6 +24,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from bag import qos
+from bag.schemas import message_class
 from bag.writer import BagWriter, Topic, WriterConfig
 
 
@@ -69,12 +69,6 @@ def declare_config(node: Node, cls):
         else:
             values[f.name] = node.declare_parameter(f.name, default).value
     return cls(**values)
-
-
-def message_class(type_name: str):
-    """The Python class of 'pkg/msg/Type' (needed for type support even on raw subscriptions)."""
-    pkg, kind, name = type_name.split("/")
-    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
 
 
 def is_hidden(topic: str) -> bool:

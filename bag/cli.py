@@ -1,0 +1,74 @@
+"""precontrol-bag: info, play, recover and export-frames for rosbag2-style MCAP bags (ours and other tools')."""
+import argparse
+import sys
+from pathlib import Path
+
+
+def _remaps(entries: list[str]) -> dict[str, str]:
+    out = {}
+    for entry in entries:
+        src, sep, dst = entry.partition(":=")
+        if not sep or not src or not dst:
+            raise SystemExit(f"--remap takes FROM:=TO, got {entry!r}")
+        out[src] = dst
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="precontrol-bag", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("info", help="topics, types, counts, duration and size of a bag")
+    p.add_argument("bag", help="bag directory or .mcap file")
+
+    p = sub.add_parser("play", help="republish a bag with its original timing and QoS")
+    p.add_argument("bag")
+    p.add_argument("-r", "--rate", type=float, default=1.0, help="speed factor (default 1.0)")
+    p.add_argument("-l", "--loop", action="store_true", help="play again from the start after the end")
+    p.add_argument("--topics", nargs="+", default=[], help="play only these topics")
+    p.add_argument("--exclude", nargs="+", default=[], help="never play these topics")
+    p.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO", help="publish FROM under the name TO")
+    p.add_argument("--start-offset", type=float, default=0.0, help="skip this many seconds of the bag")
+    p.add_argument("--duration", type=float, default=0.0, help="play only this many seconds of bag time")
+    p.add_argument("--start-paused", action="store_true",
+                   help="wait paused; resume with the /player/resume service (std_srvs/Trigger) or SIGUSR1")
+    p.add_argument("--clock", type=float, default=0.0, metavar="HZ", help="publish /clock at HZ (0: no /clock)")
+    p.add_argument("-d", "--delay", type=float, default=0.0, help="seconds to wait before the first message")
+
+    p = sub.add_parser("recover", help="rewrite a file cut short (SIGKILL) as a whole file with a summary")
+    p.add_argument("input")
+    p.add_argument("output")
+
+    p = sub.add_parser("export-frames", help="write frames of an image topic as PNG files")
+    p.add_argument("bag")
+    p.add_argument("--topic", required=True, help="a sensor_msgs/msg/Image or precontrol_interfaces ImageBatch topic")
+    p.add_argument("--out", required=True, help="folder for frame_<index>.png")
+    p.add_argument("--start", type=int, default=0, help="first frame index")
+    p.add_argument("--count", type=int, default=0, help="frames to write (0: all)")
+    p.add_argument("--every", type=int, default=1, help="write every k-th frame")
+
+    args = parser.parse_args(argv)
+    if args.command == "info":
+        from bag.info import bag_info, format_info
+        print(format_info(bag_info(args.bag)))
+    elif args.command == "play":
+        from bag.play import PlayConfig, play
+        n = play(args.bag, PlayConfig(rate=args.rate, loop=args.loop, topics=args.topics, exclude=args.exclude,
+                                      remap=_remaps(args.remap), start_offset_s=args.start_offset,
+                                      duration_s=args.duration, start_paused=args.start_paused,
+                                      clock_hz=args.clock, delay_s=args.delay))
+        print(f"published {n} messages", file=sys.stderr)
+    elif args.command == "recover":
+        from bag.recover import recover
+        n = recover(args.input, args.output)
+        print(f"{args.output}: {n} messages", file=sys.stderr)
+    elif args.command == "export-frames":
+        from bag.datasets import export_frames
+        paths = export_frames(args.bag, args.topic, Path(args.out), start=args.start,
+                              count=args.count or None, every=args.every)
+        print(f"wrote {len(paths)} frames to {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,190 @@
+"""Replaying a bag into the ROS graph with its original timing and recorded QoS, like `ros2 bag play`.
+
+Messages go out as their recorded CDR bytes at log-time spacing divided by `rate`. Pausing freezes bag time
+(and /clock): start paused with `start_paused`, then resume with the `~/resume` service (std_srvs/Trigger;
+also `~/pause` and `~/toggle_paused`) or SIGUSR1, which toggles.
+"""
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+from rosgraph_msgs.msg import Clock
+from std_srvs.srv import Trigger
+
+from bag import qos
+from bag.reader import BagReader
+from bag.schemas import message_class
+
+
+@dataclass
+class PlayConfig:
+    rate: float = 1.0
+    """Playback speed factor: 2.0 plays twice as fast."""
+    loop: bool = False
+    """Start again from the beginning after the end, until interrupted."""
+    topics: list[str] = field(default_factory=list)
+    """Only these topics; empty: all."""
+    exclude: list[str] = field(default_factory=list)
+    """Never these topics."""
+    remap: dict[str, str] = field(default_factory=dict)
+    """Recorded topic name -> name to publish on."""
+    start_offset_s: float = 0.0
+    """Skip this much of the bag's beginning."""
+    duration_s: float = 0.0
+    """Play only this much bag time after the start offset; 0: to the end."""
+    start_paused: bool = False
+    """Wait paused until resumed (service `~/resume` or SIGUSR1)."""
+    clock_hz: float = 0.0
+    """Publish bag time on /clock (rosgraph_msgs/Clock) at this rate; 0: no /clock."""
+    delay_s: float = 0.0
+    """Wait this long after creating the publishers, so that subscribers can match before the first message."""
+    progress_period_s: float = 5.0
+    """Seconds between progress lines on stderr; 0: none."""
+
+
+class BagClock:
+    """Bag time that advances at `rate` x wall time while not paused."""
+
+    def __init__(self, start_ns: int, rate: float, paused: bool):
+        self.rate = rate
+        self.paused = paused
+        self._lock = threading.Lock()
+        self._anchor_bag = start_ns
+        self._anchor_wall = time.monotonic_ns()
+
+    def now(self) -> int:
+        with self._lock:
+            if self.paused:
+                return self._anchor_bag
+            return self._anchor_bag + int((time.monotonic_ns() - self._anchor_wall) * self.rate)
+
+    def set_paused(self, paused: bool):
+        with self._lock:
+            if paused == self.paused:
+                return
+            if paused:
+                self._anchor_bag += int((time.monotonic_ns() - self._anchor_wall) * self.rate)
+            self._anchor_wall = time.monotonic_ns()
+            self.paused = paused
+
+    def restart(self, start_ns: int):
+        with self._lock:
+            self._anchor_bag, self._anchor_wall = start_ns, time.monotonic_ns()
+
+    def wall_seconds_until(self, bag_ns: int) -> float:
+        return max(0.0, (bag_ns - self.now()) / 1e9 / self.rate)
+
+
+def profile_for(offered_qos_profiles: str) -> QoSProfile:
+    """The recorded publisher's QoS (the first one's, as rosbag2 plays it); reliable/volatile if unrecorded."""
+    profiles = qos.load(offered_qos_profiles)
+    return qos.dict_to_profile(profiles[0]) if profiles else QoSProfile(depth=10)
+
+
+class Player(Node):
+    def __init__(self, bag_path: str | Path, config: PlayConfig = PlayConfig()):
+        super().__init__("player")
+        self.config = config
+        self.reader = BagReader(bag_path)
+        self.publishers_by_topic = {}
+        for name, topic in self.reader.topics.items():
+            if (config.topics and name not in config.topics) or name in config.exclude:
+                continue
+            try:
+                msg_type = message_class(topic.type)
+            except (ImportError, AttributeError, ValueError) as e:
+                self.get_logger().warning(f"not playing {name}: type {topic.type} is not installed ({e})")
+                continue
+            self.publishers_by_topic[name] = self.create_publisher(
+                msg_type, config.remap.get(name, name), profile_for(topic.offered_qos_profiles))
+        self.clock_publisher = self.create_publisher(Clock, "/clock", 10) if config.clock_hz > 0 else None
+        first, self.last_ns = self.reader.time_range()
+        self.start_ns = first + int(config.start_offset_s * 1e9)
+        self.end_ns = self.start_ns + int(config.duration_s * 1e9) if config.duration_s > 0 else self.last_ns + 1
+        self.clock = BagClock(self.start_ns, config.rate, config.start_paused)
+        self.published = 0
+        for verb, paused in (("pause", True), ("resume", False), ("toggle_paused", None)):
+            self.create_service(Trigger, f"~/{verb}", lambda req, res, p=paused: self._pause_service(p, res))
+
+    def _pause_service(self, paused, response):
+        self.set_paused(not self.clock.paused if paused is None else paused)
+        response.success, response.message = True, "paused" if self.clock.paused else "playing"
+        return response
+
+    def set_paused(self, paused: bool):
+        self.clock.set_paused(paused)
+        self.get_logger().info("paused" if paused else "playing")
+
+    def _publish_clock(self):
+        t = self.clock.now()
+        msg = Clock()
+        msg.clock.sec, msg.clock.nanosec = t // 10**9, t % 10**9
+        self.clock_publisher.publish(msg)
+
+    def _wait_until(self, bag_ns: int):
+        """Sleep until bag time reaches bag_ns, publishing /clock and progress on the way."""
+        while True:
+            wait = self.clock.wall_seconds_until(bag_ns) if not self.clock.paused else 0.05
+            if self.clock_publisher is not None:
+                now = time.monotonic()
+                if now >= self._next_clock:
+                    self._publish_clock()
+                    self._next_clock = now + 1.0 / self.config.clock_hz
+                wait = min(wait, max(0.0, self._next_clock - now))
+            if self.config.progress_period_s and time.monotonic() >= self._next_progress:
+                self._progress()
+            if not self.clock.paused and self.clock.now() >= bag_ns:
+                return
+            time.sleep(min(wait, 0.05))
+
+    def _progress(self):
+        done = (self.clock.now() - self.start_ns) / 1e9
+        total = (min(self.end_ns, self.last_ns) - self.start_ns) / 1e9
+        print(f"[play] {done:.1f}/{total:.1f} s of bag time, {self.published} messages"
+              f"{' (paused)' if self.clock.paused else ''}", file=sys.stderr, flush=True)
+        self._next_progress = time.monotonic() + self.config.progress_period_s
+
+    def play(self):
+        """Play once (or until interrupted with `loop`); returns the number of messages published."""
+        self._next_clock = time.monotonic()
+        self._next_progress = time.monotonic() + self.config.progress_period_s
+        if self.config.delay_s > 0:
+            time.sleep(self.config.delay_s)
+        while True:
+            self.clock.restart(self.start_ns)
+            for m in self.reader.messages(list(self.publishers_by_topic), self.start_ns, self.end_ns):
+                self._wait_until(m.log_time)
+                self.publishers_by_topic[m.topic].publish(m.data)
+                self.published += 1
+            if not self.config.loop or not rclpy.ok():
+                return self.published
+
+
+def play(bag_path: str | Path, config: PlayConfig = PlayConfig()) -> int:
+    """Run a Player in this process (rclpy initialised here); returns the number of messages published."""
+    # No command-line arguments: rcl would read a --remap FROM:=TO of ours as a global remapping rule.
+    rclpy.init(args=[])
+    player = Player(bag_path, config)
+    executor = SingleThreadedExecutor()
+    executor.add_node(player)
+    # Services (pause/resume) are served beside the playback loop, which keeps the main thread for timing.
+    spinner = threading.Thread(target=executor.spin)
+    spinner.start()
+    signal.signal(signal.SIGUSR1, lambda *_: player.set_paused(not player.clock.paused))
+    try:
+        return player.play()
+    except KeyboardInterrupt:
+        return player.published
+    finally:
+        # Joined before teardown: a thread still inside rcl at interpreter exit aborts the process.
+        executor.shutdown()
+        spinner.join()
+        player.destroy_node()
+        rclpy.try_shutdown()

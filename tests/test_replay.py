@@ -1,0 +1,189 @@
+"""precontrol-bag play in its own process over real DDS, heard by a listener process: timing at rates 1 and 2,
+topic filters and remapping, /clock, start paused + SIGUSR1, and a bag written by rosbags (another tool)."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from bag.writer import BagWriter, Topic
+
+ROOT = Path(__file__).resolve().parents[1]
+TYPES = get_typestore(Stores.ROS2_JAZZY)
+N, PERIOD_NS = 20, 50_000_000
+T0 = 1_700_000_000_000_000_000
+
+# Prints one JSON line per message heard: topic, receive time (monotonic s), value.
+LISTENER = r"""
+import json, sys, time
+import rclpy
+from rclpy.node import Node
+from rclpy.executors import ExternalShutdownException
+from rclpy.qos import QoSProfile, DurabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from rosgraph_msgs.msg import Clock
+rclpy.init()
+node = Node("listener")
+def heard(topic, value):
+    print(json.dumps([topic, time.monotonic(), value]), flush=True)
+for topic in sys.argv[1:]:
+    if topic == "/clock":
+        node.create_subscription(Clock, topic, lambda m: heard("/clock", m.clock.sec * 10**9 + m.clock.nanosec), 100)
+    elif "status" in topic:
+        node.create_subscription(String, topic, lambda m, t=topic: heard(t, m.data),
+                                 QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    else:
+        node.create_subscription(JointState, topic, lambda m, t=topic: heard(t, m.position.tolist()), 100)
+print(json.dumps(["ready", time.monotonic(), None]), flush=True)
+matched = set()
+try:
+    while rclpy.ok():
+        rclpy.spin_once(node, timeout_sec=0.05)
+        for topic in set(sys.argv[1:]) - matched:
+            if node.count_publishers(topic):
+                matched.add(topic)
+                print(json.dumps(["matched", time.monotonic(), topic]), flush=True)
+except (KeyboardInterrupt, ExternalShutdownException):
+    pass
+"""
+
+
+def ros_env(tmp_path: Path) -> dict:
+    return dict(os.environ, ROS_LOG_DIR=str(tmp_path / "roslog"), PYTHONPATH=str(ROOT))
+
+
+def joint_state(i: int):
+    msg = TYPES.types["sensor_msgs/msg/JointState"](
+        header=TYPES.types["std_msgs/msg/Header"](
+            stamp=TYPES.types["builtin_interfaces/msg/Time"](sec=i, nanosec=0), frame_id=""),
+        name=["j0"], position=np.array([float(i)]), velocity=np.array([], float), effort=np.array([], float))
+    return TYPES.serialize_cdr(msg, "sensor_msgs/msg/JointState")
+
+
+def string(text: str):
+    return TYPES.serialize_cdr(TYPES.types["std_msgs/msg/String"](data=text), "std_msgs/msg/String")
+
+
+@pytest.fixture(scope="module")
+def our_bag(tmp_path_factory) -> Path:
+    """A bag from our writer: /joint_states every 50 ms, /arm/joint_states likewise, a latched /status."""
+    path = tmp_path_factory.mktemp("play") / "bag"
+    latched = "- history: keep_last\n  depth: 1\n  reliability: reliable\n  durability: transient_local\n"
+    with BagWriter(path) as w:
+        w.add_topic(Topic("/joint_states", "sensor_msgs/msg/JointState"))
+        w.add_topic(Topic("/arm/joint_states", "sensor_msgs/msg/JointState"))
+        w.add_topic(Topic("/status", "std_msgs/msg/String", offered_qos_profiles=latched))
+        w.write("/status", string("up"), T0)
+        for i in range(N):
+            w.write("/joint_states", joint_state(i), T0 + i * PERIOD_NS)
+            w.write("/arm/joint_states", joint_state(100 + i), T0 + i * PERIOD_NS + 1000)
+    return path
+
+
+def play_and_listen(tmp_path: Path, bag: Path, listen: list[str], play_args: list[str], played=None,
+                    paused_for: float = 0.3) -> list:
+    """Play paused until the listener has discovered the player on every topic in `played` (default: all it
+    listens to), then resume with SIGUSR1 after `paused_for` s; returns the listener's lines, with a
+    ["resumed", time, None] line added. Discovery on a loaded machine can take seconds, so no fixed delay."""
+    env = ros_env(tmp_path)
+    listener = subprocess.Popen([sys.executable, "-c", LISTENER, *listen], cwd=ROOT, env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    lines = [json.loads(listener.stdout.readline())]
+    assert lines[0][0] == "ready"
+    player = subprocess.Popen([sys.executable, "-m", "bag.cli", "play", str(bag), "--start-paused", *play_args],
+                              cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    waiting = set(listen if played is None else played)
+    while waiting:
+        line = json.loads(listener.stdout.readline())
+        lines.append(line)
+        if line[0] == "matched":
+            waiting.discard(line[2])
+    time.sleep(paused_for)
+    lines.append(["resumed", time.monotonic(), None])
+    player.send_signal(signal.SIGUSR1)
+    _, err = player.communicate(timeout=60)
+    assert player.returncode == 0, err
+    time.sleep(0.3)
+    listener.send_signal(signal.SIGINT)
+    out, _ = listener.communicate(timeout=15)
+    return lines + [json.loads(line) for line in out.splitlines() if line.strip()]
+
+
+def heard(lines: list, topic: str) -> list:
+    return [(t, v) for name, t, v in lines if name == topic]
+
+
+@pytest.mark.parametrize("rate", [1.0, 2.0])
+def test_replay_keeps_the_recorded_timing(tmp_path, our_bag, rate):
+    lines = play_and_listen(tmp_path, our_bag, ["/joint_states"], ["--rate", str(rate)])
+    got = heard(lines, "/joint_states")
+    assert [v for _, v in got] == [[float(i)] for i in range(N)]
+    times = np.array([t for t, _ in got])
+    period = PERIOD_NS / 1e9 / rate
+    # Each message at its own time: arrival minus schedule is one constant (the latency) up to jitter; a
+    # loaded machine can delay a single delivery, so the bound is on 90 % of them.
+    lateness = times - period * np.arange(N)
+    assert np.percentile(np.abs(lateness - np.median(lateness)), 90) < 0.01
+    assert abs(np.median(np.diff(times)) - period) < 0.05 * period
+
+
+def test_topic_filter_remap_and_latched_qos(tmp_path, our_bag):
+    lines = play_and_listen(tmp_path, our_bag, ["/joint_states", "/renamed", "/status"],
+                            ["--topics", "/arm/joint_states", "/status", "--remap", "/arm/joint_states:=/renamed"],
+                            played=["/renamed", "/status"])
+    assert heard(lines, "/joint_states") == []
+    assert [v for _, v in heard(lines, "/renamed")] == [[100.0 + i] for i in range(N)]
+    # Played with its recorded transient_local QoS, so a transient_local subscriber matches it.
+    assert [v for _, v in heard(lines, "/status")] == ["up"]
+
+
+def test_clock_is_published_with_bag_time(tmp_path, our_bag):
+    lines = play_and_listen(tmp_path, our_bag, ["/clock", "/joint_states"],
+                            ["--clock", "50", "--topics", "/joint_states"])
+    clock = heard(lines, "/clock")
+    values = [v for _, v in clock]
+    assert values == sorted(values)
+    # Paused: /clock holds the start time. Playing: 50 Hz of bag time over ~0.95 s, advancing with wall time.
+    resumed = heard(lines, "resumed")[0][0]
+    assert all(v == T0 for t, v in clock if t < resumed - 0.05)
+    playing = [(t, v) for t, v in clock if v > T0]
+    assert len(playing) >= 35
+    assert values[-1] <= T0 + N * PERIOD_NS
+    rate = (playing[-1][1] - playing[0][1]) / 1e9 / (playing[-1][0] - playing[0][0])
+    assert 0.9 < rate < 1.1
+
+
+def test_start_paused_then_sigusr1_resumes(tmp_path, our_bag):
+    lines = play_and_listen(tmp_path, our_bag, ["/joint_states"], ["--topics", "/joint_states", "--duration", "0.5"],
+                            paused_for=2.0)
+    got = heard(lines, "/joint_states")
+    assert got and got[0][0] >= heard(lines, "resumed")[0][0]
+    # --duration 0.5: bag time [T0, T0 + 0.5 s) holds the first 10 messages.
+    assert [v for _, v in got] == [[float(i)] for i in range(10)]
+
+
+def test_start_offset(tmp_path, our_bag):
+    lines = play_and_listen(tmp_path, our_bag, ["/joint_states"], ["--start-offset", "0.5", "--topics", "/joint_states"])
+    assert [v for _, v in heard(lines, "/joint_states")] == [[float(i)] for i in range(10, N)]
+
+
+def test_plays_a_bag_written_by_rosbags(tmp_path):
+    path = tmp_path / "rosbags_bag"
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conn = w.add_connection("/joint_states", "sensor_msgs/msg/JointState", typestore=TYPES)
+        for i in range(N):
+            w.write(conn, T0 + i * PERIOD_NS, joint_state(i))
+    assert list(path.glob("*.mcap"))
+    info = subprocess.run([sys.executable, "-m", "bag.cli", "info", str(path)], cwd=ROOT, env=ros_env(tmp_path),
+                          capture_output=True, text=True, check=True).stdout
+    assert "/joint_states" in info and f"Count: {N}" in info and "sensor_msgs/msg/JointState" in info
+    got = heard(play_and_listen(tmp_path, path, ["/joint_states"], []), "/joint_states")
+    assert [v for _, v in got] == [[float(i)] for i in range(N)]
