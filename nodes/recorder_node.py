@@ -15,17 +15,16 @@ SIGINT/SIGTERM close the bag (summary, metadata.yaml); after SIGKILL run `precon
 """
 import collections
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from bag import qos
 from bag.schemas import message_class
 from bag.writer import BagWriter, Topic, WriterConfig
+from nodes.base import PrecontrolNode
 
 
 @dataclass
@@ -52,23 +51,6 @@ class RecorderConfig:
     """See WriterConfig.max_file_duration_s."""
     progress_period_s: float = 5.0
     """How often a progress line (messages, MB) is logged; 0: never."""
-
-
-PARAM_TYPES = {str: Parameter.Type.STRING, bool: Parameter.Type.BOOL, int: Parameter.Type.INTEGER,
-               float: Parameter.Type.DOUBLE, list[str]: Parameter.Type.STRING_ARRAY}
-
-
-def declare_config(node: Node, cls):
-    """A config dataclass filled from the node's parameters, each declared with the field's default."""
-    values = {}
-    for f in fields(cls):
-        default = f.default_factory() if callable(f.default_factory) else f.default
-        if f.type == list[str] and not default:
-            # An empty list has no parameter type of its own: declare the type, the value may stay unset.
-            values[f.name] = list(node.declare_parameter(f.name, Parameter.Type.STRING_ARRAY).value or [])
-        else:
-            values[f.name] = node.declare_parameter(f.name, default).value
-    return cls(**values)
 
 
 def is_hidden(topic: str) -> bool:
@@ -104,10 +86,9 @@ class TopicRecording:
         return False
 
 
-class RecorderNode(Node):
+class RecorderNode(PrecontrolNode):
     def __init__(self):
-        super().__init__("recorder")
-        self.config = declare_config(self, RecorderConfig)
+        super().__init__("recorder", RecorderConfig)
         c = self.config
         self.writer = BagWriter(c.output_dir, WriterConfig(
             chunk_size=c.chunk_size, max_chunk_age_s=c.max_chunk_age_s, max_file_bytes=c.max_file_bytes,
@@ -199,25 +180,29 @@ class RecorderNode(Node):
             f"{self.writer.message_count()} messages on {len(self.writer.topics)} topics, "
             f"{self.bytes_received / 1e6:.1f} MB in {elapsed:.0f} s, {self.write_errors} errors")
 
-    def close(self):
+    def destroy_node(self):
         self.writer.close()
         self.get_logger().info(
             f"closed {self.writer.dir}: {self.writer.message_count()} messages in {len(self.writer.files)} files")
+        super().destroy_node()
 
 
 def main(args=None):
+    # Not nodes.base.run_node: its EventsExecutor fails on two-argument (message info) callbacks in this rclpy,
+    # and the message info is where the send time and the de-duplication key come from.
     rclpy.init(args=args)
-    node = RecorderNode()
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
+    node = None
     try:
+        node = RecorderNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        node.close()
-        node.destroy_node()
+        if node is not None:
+            node.destroy_node()
         rclpy.try_shutdown()
 
 
