@@ -68,7 +68,6 @@ class TaskEnv:
         action = np.clip(action, -1.0, 1.0)
         self.robot.set_delta_target(action, CONTROL_DT, ACTION_SCALE)
         for _ in range(SUBSTEPS):
-            self.robot.apply_arm_pd()
             self.task.pre_substep()
             pb.stepSimulation(physicsClientId=self.client)
         self.step_count += 1

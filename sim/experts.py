@@ -41,20 +41,53 @@ def frame_quaternion(approach: np.ndarray, opening: np.ndarray) -> list[float]:
     return [qx, qy, qz, w]
 
 
+class IKSolver:
+    """Inverse kinematics on a private copy of the robot, so that the solver can iterate from its own
+    solutions (pybullet's IK starts from the body's current joints) without touching the simulated robot."""
+
+    def __init__(self, env: TaskEnv):
+        self.client = pb.connect(pb.DIRECT)
+        self.body = pb.loadURDF(env.robot.spec.urdf_path, env.robot.base_position, env.robot.base_orientation,
+                                useFixedBase=True,
+                                physicsClientId=self.client)
+        self.joint_ids, self.ee_link = env.robot.joint_ids, env.robot.ee_link_id
+        movable = [i for i in range(pb.getNumJoints(self.body, physicsClientId=self.client))
+                   if pb.getJointInfo(self.body, i, physicsClientId=self.client)[2] != pb.JOINT_FIXED]
+        self.columns = [movable.index(j) for j in self.joint_ids]
+        # The null space prefers the home pose: without it the solver drifts into twisted, elbow-down poses.
+        order = np.argsort(self.columns)
+        robot = env.robot
+        self.null_space = dict(lowerLimits=list(robot.lower[order]), upperLimits=list(robot.upper[order]),
+                               jointRanges=list((robot.upper - robot.lower)[order]),
+                               restPoses=list(np.asarray(env.home)[order]))
+
+    def solve(self, q: np.ndarray, position: np.ndarray, orientation=None, iterations: int = 4) -> np.ndarray:
+        """Joint positions (J,) that put the ee link at `position` (and `orientation`, xyzw, if given),
+        starting from q (J,)."""
+        options = dict(self.null_space)
+        if orientation is not None:
+            options["targetOrientation"] = orientation
+        for _ in range(iterations):
+            for j, value in zip(self.joint_ids, q):
+                pb.resetJointState(self.body, j, float(value), physicsClientId=self.client)
+            if np.linalg.norm(np.array(pb.getLinkState(self.body, self.ee_link, computeForwardKinematics=True,
+                                                       physicsClientId=self.client)[4]) - position) < 1e-3:
+                break
+            q = np.array(pb.calculateInverseKinematics(self.body, self.ee_link, list(position),
+                                                       maxNumIterations=50, residualThreshold=1e-4,
+                                                       physicsClientId=self.client, **options))[self.columns]
+        return q
+
+    def close(self) -> None:
+        pb.disconnect(physicsClientId=self.client)
+
+
 class Controller:
     """One env's scripted policy; `phase` restarts whenever the env starts a new episode."""
 
     def __init__(self, env: TaskEnv):
         self.env, self.robot, self.task = env, env.robot, env.task
-        movable = [i for i in range(pb.getNumJoints(self.robot.body, physicsClientId=env.client))
-                   if pb.getJointInfo(self.robot.body, i, physicsClientId=env.client)[2] != pb.JOINT_FIXED]
-        self.ik_columns = [movable.index(j) for j in self.robot.joint_ids]
-        # Null-space IK wants every movable joint: spec joints where known, a wide range elsewhere.
-        order = np.argsort(self.ik_columns)
-        self.ik_lower = list(self.robot.lower[order])
-        self.ik_upper = list(self.robot.upper[order])
-        self.ik_ranges = list((self.robot.upper - self.robot.lower)[order])
-        self.ik_rest = list(np.asarray(env.home)[order])
+        self.ik = IKSolver(env)
         self.n_arm = len(self.robot.arm_ids)
         self.phase, self.phase_steps = None, 0
 
@@ -86,14 +119,7 @@ class Controller:
         the hand, which trails it by the PD drive's lag (damping / stiffness = 0.2 s)."""
         delta = np.asarray(position) - self.command
         self.command = self.command + delta * min(1.0, CARTESIAN_STEP / max(float(np.linalg.norm(delta)), 1e-9))
-        if orientation is None:  # position only, with the home pose as the null-space preference
-            ik_options = dict(lowerLimits=self.ik_lower, upperLimits=self.ik_upper, jointRanges=self.ik_ranges,
-                              restPoses=self.ik_rest)
-        else:
-            ik_options = dict(targetOrientation=orientation)
-        q = np.array(pb.calculateInverseKinematics(
-            self.robot.body, self.robot.ee_link_id, self.command.tolist(), maxNumIterations=50,
-            residualThreshold=1e-4, physicsClientId=self.env.client, **ik_options))[self.ik_columns]
+        q = self.ik.solve(self.robot.joint_state()[0], self.command, orientation)
         q[self.n_arm:] = self.robot.upper[self.n_arm:] if hand_open else self.robot.lower[self.n_arm:]
         step = self.robot.speed_scale * CONTROL_DT * ACTION_SCALE
         distance = float(np.linalg.norm(np.asarray(position) - self.hand()))
@@ -117,12 +143,15 @@ class PickController(Controller):
     """open+hover -> descend -> close -> lift (Pick: to the goal height; Move: to the goal)."""
 
     def first_phase(self):
+        _, orientation = self.robot.link_pose(self.robot.ee_link_id)
+        self.home_opening_y = np.array(pb.getMatrixFromQuaternion(orientation)).reshape(3, 3)[1, 1] or 1.0
         return "hover"
 
     def grasp_orientation(self) -> list[float]:
         _, q = pb.getBasePositionAndOrientation(self.task.object, physicsClientId=self.env.client)
-        yaw = pb.getEulerFromQuaternion(q)[2] % (np.pi / 2)  # a cube face normal, within 90 degrees
-        opening = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        # The cube face normal nearest to world y (the home pose's opening axis: no wrist turn at reset).
+        yaw = (pb.getEulerFromQuaternion(q)[2] + np.pi / 4) % (np.pi / 2) - np.pi / 4
+        opening = np.array([-np.sin(yaw), np.cos(yaw), 0.0]) * np.sign(self.home_opening_y)
         return frame_quaternion(DOWN, opening)
 
     def lift_target(self, obj: np.ndarray) -> np.ndarray:

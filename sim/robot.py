@@ -1,22 +1,29 @@
-"""A `RobotSpec` loaded into one PyBullet client: joint state, PD drive, link poses and arm contact forces.
+"""A `RobotSpec` loaded into one PyBullet client: joint state, position drive, link poses, arm contact forces.
 
-The arm is driven by an explicit joint-space PD law (PixMC's stiffness/damping, torque limited by the URDF
-efforts) computed every 240 Hz substep; the robot feels no gravity, as in PixMC (disable_gravity on the robot
-asset): the scene's gravity is zero and objects get their weight as an external force (see `sim.scene`).
-The hand joints use PyBullet's constraint position motors: PixMC's hand stiffness (1e6) is far beyond what an
-explicit PD law can integrate at 240 Hz.
+Drive: PixMC's arm PD (stiffness 400, damping 80) is heavily overdamped, so its response is a first-order lag
+with time constant tau = damping / stiffness (0.2 s). An explicit PD torque law reproduces it but is unstable
+at 240 Hz in the arm's low-inertia modes (joints 1 and 3 counter-rotating when joint 2 is near 0), so the arm
+uses Bullet's implicit position motor with that lag: the motor drives qdot towards (target - q) / tau, i.e.
+positionGain = substep / tau, velocityGain = 1, force limited by the URDF efforts. The hand uses the same
+motor with PixMC's (near rigid) hand gains, capped at positionGain 1. The robot feels no gravity, as in PixMC
+(disable_gravity on the robot asset): the scene's gravity is zero and loose objects get their weight as an
+external force (see `sim.scene`).
 """
 import numpy as np
 import pybullet as pb
 
 from sim.robot_spec import RobotSpec
+from sim.scene import SUBSTEP_DT
 
 
 class Robot:
     def __init__(self, client: int, spec: RobotSpec, base_position, base_yaw: float):
         self.client = client
         self.spec = spec
-        self.body = pb.loadURDF(spec.urdf_path, base_position, pb.getQuaternionFromEuler([0, 0, base_yaw]),
+        # Kept because getBasePositionAndOrientation reports the base's centre of mass, not its URDF frame.
+        self.base_position = tuple(base_position)
+        self.base_orientation = pb.getQuaternionFromEuler([0, 0, base_yaw])
+        self.body = pb.loadURDF(spec.urdf_path, self.base_position, self.base_orientation,
                                 useFixedBase=True, flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
         joint_index, link_index = {}, {}
         lower, upper, effort = {}, {}, {}
@@ -38,18 +45,17 @@ class Robot:
         self.hand_ids = self.joint_ids[len(spec.arm_joints):]
         self.lower = np.array([lower[n] for n in spec.joints])
         self.upper = np.array([upper[n] for n in spec.joints])
-        self.arm_effort = np.array([effort[n] for n in spec.arm_joints])
+        self.effort = np.array([effort[n] for n in spec.arm_joints] + [spec.hand_effort] * len(spec.hand_joints))
         self.link_ids = link_index
         # Arm links = the links the arm joints move (PixMC's "link" bodies, less the fixed base).
         self.arm_link_ids = set(self.arm_ids)
         self.camera_link_id = link_index[spec.camera_link]
         self.ee_link_id = link_index[spec.ee_link]
         self.fingertip_link_ids = [link_index[n] for n in spec.fingertip_links]
-        n_arm = len(spec.arm_joints)
-        self.speed_scale = np.array([spec.arm_speed_scale] * n_arm + [spec.hand_speed_scale] * len(spec.hand_joints))
-        # Free the arm joints from PyBullet's default velocity motors so the PD torques act alone.
-        pb.setJointMotorControlArray(self.body, self.arm_ids, pb.VELOCITY_CONTROL, forces=[0.0] * n_arm,
-                                     physicsClientId=client)
+        n_arm, n_hand = len(spec.arm_joints), len(spec.hand_joints)
+        self.speed_scale = np.array([spec.arm_speed_scale] * n_arm + [spec.hand_speed_scale] * n_hand)
+        self.position_gain = [min(1.0, SUBSTEP_DT * spec.arm_stiffness / spec.arm_damping)] * n_arm + \
+            [min(1.0, SUBSTEP_DT * spec.hand_stiffness / spec.hand_damping)] * n_hand
         self.target = np.array(spec.home_position, dtype=np.float64)
 
     def reset(self, position: np.ndarray) -> None:
@@ -57,29 +63,18 @@ class Robot:
         for j, q in zip(self.joint_ids, position):
             pb.resetJointState(self.body, j, float(q), 0.0, physicsClientId=self.client)
         self.target = np.array(position, dtype=np.float64)
-        self._command_hand()
+        self._command()
 
     def set_delta_target(self, action: np.ndarray, dt: float, action_scale: float) -> None:
         """PixMC's control: target = clamp(target + speed_scale * dt * action * action_scale, limits)."""
         self.target = np.clip(self.target + self.speed_scale * dt * action * action_scale, self.lower, self.upper)
-        self._command_hand()
+        self._command()
 
-    def _command_hand(self) -> None:
-        n = len(self.hand_ids)
-        pb.setJointMotorControlArray(self.body, self.hand_ids, pb.POSITION_CONTROL,
-                                     targetPositions=self.target[-n:], forces=[self.spec.hand_effort] * n,
-                                     physicsClientId=self.client)
-
-    def apply_arm_pd(self) -> None:
-        """Arm torques for this substep: stiffness * (target - q) - damping * qdot, within the effort limits."""
-        states = pb.getJointStates(self.body, self.arm_ids, physicsClientId=self.client)
-        q = np.array([s[0] for s in states])
-        qd = np.array([s[1] for s in states])
-        n = len(self.arm_ids)
-        torque = self.spec.arm_stiffness * (self.target[:n] - q) - self.spec.arm_damping * qd
-        pb.setJointMotorControlArray(self.body, self.arm_ids, pb.TORQUE_CONTROL,
-                                     forces=np.clip(torque, -self.arm_effort, self.arm_effort),
-                                     physicsClientId=self.client)
+    def _command(self) -> None:
+        n = len(self.joint_ids)
+        pb.setJointMotorControlArray(self.body, self.joint_ids, pb.POSITION_CONTROL, targetPositions=self.target,
+                                     forces=self.effort, positionGains=self.position_gain,
+                                     velocityGains=[1.0] * n, physicsClientId=self.client)
 
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
         """Joint positions and velocities, each (J,) float64, in spec.joints order."""
