@@ -11,7 +11,12 @@ py="$venv/bin/python"
 pkg="$root/msgs_py/precontrol_interfaces"
 build="$root/build/precontrol_interfaces"
 
-inputs=$(cd "$pkg" && find . -type f | sort | xargs sha256sum | sha256sum | cut -c1-16)
+# Several checkouts' scripts may share one venv: one build at a time, and the check below runs after waiting.
+mkdir -p "$root/build"
+exec 9>"$root/build/.precontrol_interfaces.lock"
+flock 9
+inputs=$( (cd "$pkg" && find . -type f | sort | xargs sha256sum; sha256sum < "$root/deploy/build_interfaces.sh") \
+  | sha256sum | cut -c1-16)
 stamp="$venv/share/precontrol_interfaces/.built-$inputs"
 if [ -f "$stamp" ] && "$py" -c "import precontrol_interfaces.msg" 2>/dev/null; then
   exit 0
