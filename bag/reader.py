@@ -160,6 +160,10 @@ class BagReader:
                 out.setdefault(channel.topic, f.topic(channel))
         return out
 
+    def schema_texts(self) -> dict[str, str]:
+        """Type name -> the schema text recorded for it (the full .msg definition)."""
+        return {s.name: s.data.decode() for f in self.files for s in f.schemas.values()}
+
     def message_counts(self) -> dict[str, int]:
         total = {}
         for f in self.files:

@@ -1,0 +1,157 @@
+"""Recorded bags as training data, decoded with the schemas stored in the files (no ROS installation needed).
+
+- MAE pre-training: `image_messages(path)` is the reader callable `learner.image_data.McapImages` takes
+  (sensor_msgs/Image-layout messages of every image topic, or of one with `image_reader(topic)`);
+  `image_frames(path, topic)` yields (N, H, W, 3) uint8 batches.
+- Behaviour cloning: `demonstration(path, image_topic, joint_topic, action_topic)` pairs each image with the
+  joint state and the action of the same step: by `sequence` where the messages carry one (precontrol's
+  ImageBatch / EnvStep / ActionBatch), else by header stamp; an action type without either (std_msgs
+  Float64MultiArray) pairs with the first action received after the image and before the next one.
+"""
+import functools
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from mcap_ros2._dynamic import generate_dynamic
+from PIL import Image as PILImage
+
+from bag.reader import BagReader, RecordedMessage
+from learner.image_data import image_message_to_array
+
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "precontrol_interfaces/msg/ImageBatch")
+
+
+class Decoder:
+    """CDR bytes -> message objects with attribute access, from the schema texts of one bag."""
+
+    def __init__(self, reader: BagReader):
+        self._texts = reader.schema_texts()
+
+    @functools.cache
+    def _decode_fn(self, type_name: str) -> Callable[[bytes], object]:
+        return generate_dynamic(type_name, self._texts[type_name])[type_name]
+
+    def __call__(self, m: RecordedMessage):
+        return self._decode_fn(m.type)(m.data)
+
+
+def image_messages(path: str | Path, topic: str | None = None) -> Iterator:
+    """Image messages (sensor_msgs/Image layout) of `topic`, or of every image topic; the images of an
+    ImageBatch come out one by one, in env order."""
+    reader = BagReader(path)
+    topics = [name for name, t in reader.topics.items()
+              if (topic is None or name == topic) and t.type in IMAGE_TYPES]
+    if topic is not None and not topics:
+        raise KeyError(f"{path} has no image topic {topic!r}; image topics: "
+                       f"{[n for n, t in reader.topics.items() if t.type in IMAGE_TYPES]}")
+    decode = Decoder(reader)
+    for m in reader.messages(topics):
+        msg = decode(m)
+        yield from (msg.images if m.type == IMAGE_TYPES[1] else [msg])
+
+
+def image_reader(topic: str) -> Callable[[Path], Iterator]:
+    """A reader callable for `McapImages` restricted to one topic."""
+    return functools.partial(image_messages, topic=topic)
+
+
+def image_frames(path: str | Path, topic: str, batch_size: int = 64) -> Iterator[np.ndarray]:
+    """(N, H, W, 3) uint8 RGB batches (N <= batch_size; a new batch starts where the image size changes)."""
+    batch = []
+    for msg in image_messages(path, topic):
+        frame = image_message_to_array(msg)
+        if batch and (len(batch) == batch_size or frame.shape != batch[0].shape):
+            yield np.stack(batch)
+            batch = []
+        batch.append(frame)
+    if batch:
+        yield np.stack(batch)
+
+
+def export_frames(path: str | Path, topic: str, out_dir: Path, start: int = 0, count: int | None = None,
+                  every: int = 1) -> list[Path]:
+    """Write frames start, start+every, ... (at most `count`) of an image topic as frame_<index>.png."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for i, msg in enumerate(image_messages(path, topic)):
+        if i < start or (i - start) % every:
+            continue
+        if count is not None and len(written) == count:
+            break
+        target = out_dir / f"frame_{i:06d}.png"
+        PILImage.fromarray(image_message_to_array(msg)).save(target)
+        written.append(target)
+    return written
+
+
+@dataclass
+class Demonstration:
+    """Synchronised steps of one recording; row t of every array belongs to the same step."""
+    images: np.ndarray
+    """(T, H, W, 3) uint8 RGB."""
+    joints: np.ndarray
+    """(T, J) float32: JointState positions, or EnvStep proprio of the chosen env."""
+    actions: np.ndarray
+    """(T, A) float32."""
+    keys: np.ndarray
+    """(T,) int64: the sequence numbers or header stamps (ns) the steps were matched by."""
+
+
+def _key(msg) -> int | None:
+    if hasattr(msg, "sequence"):
+        return int(msg.sequence)
+    if hasattr(msg, "header"):
+        return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+    return None
+
+
+def _image(msg, env: int) -> np.ndarray:
+    return image_message_to_array(msg.images[env] if hasattr(msg, "images") else msg)
+
+
+def _joints(msg, env: int) -> np.ndarray:
+    if hasattr(msg, "proprio"):  # EnvStep: (num_envs, proprio_dim) row-major
+        return np.asarray(msg.proprio, np.float32).reshape(msg.num_envs, -1)[env]
+    return np.asarray(msg.position, np.float32)
+
+
+def _action(msg, env: int) -> np.ndarray:
+    if hasattr(msg, "actions"):  # ActionBatch: (num_envs, action_dim) row-major
+        return np.asarray(msg.actions, np.float32).reshape(msg.num_envs, msg.action_dim)[env]
+    return np.asarray(msg.data, np.float32)
+
+
+def demonstration(path: str | Path, image_topic: str, joint_topic: str, action_topic: str,
+                  env: int = 0) -> Demonstration:
+    """The (image, joint state, action) steps of a bag; steps missing any of the three are left out.
+    `env` picks the env of batched precontrol messages."""
+    reader = BagReader(path)
+    decode = Decoder(reader)
+    images, joints, actions, unkeyed_actions = {}, {}, {}, []
+    image_times = []
+    for m in reader.messages([image_topic, joint_topic, action_topic]):
+        msg = decode(m)
+        if m.topic == image_topic:
+            images[_key(msg)] = _image(msg, env)
+            image_times.append((m.log_time, _key(msg)))
+        elif m.topic == joint_topic:
+            joints[_key(msg)] = _joints(msg, env)
+        elif _key(msg) is None:
+            unkeyed_actions.append((m.log_time, _action(msg, env)))
+        else:
+            actions[_key(msg)] = _action(msg, env)
+    if unkeyed_actions:
+        # Each image takes the first action that arrives after it, if that comes before the next image.
+        times = np.array([t for t, _ in unkeyed_actions])
+        bounds = [t for t, _ in image_times[1:]] + [np.iinfo(np.int64).max]
+        for (t, key), next_t in zip(image_times, bounds):
+            i = int(np.searchsorted(times, t))
+            if i < len(times) and times[i] < next_t:
+                actions[key] = unkeyed_actions[i][1]
+    keys = sorted(k for k in images if k in joints and k in actions)
+    if not keys:
+        raise ValueError(f"no step of {path} has all of {image_topic}, {joint_topic} and {action_topic}")
+    return Demonstration(images=np.stack([images[k] for k in keys]), joints=np.stack([joints[k] for k in keys]),
+                         actions=np.stack([actions[k] for k in keys]), keys=np.array(keys, np.int64))
