@@ -1,0 +1,217 @@
+"""Safety for commanding a real arm from a learned policy: plain Python, no ROS, unit tested.
+
+- `JointLimits` / `make_limits`: position limits (the trained robot's, shrunk by a margin, optionally tightened
+  further), the largest change per command (from a joint velocity limit and the command rate), the largest
+  change of that change (acceleration), and the largest distance between command and measured position.
+- `SafetyFilter`: a desired target -> a command within every limit, relative to the previous command.
+- `CommandGate`: the state machine: waiting -> running; a watchdog holds when camera or joint input is older
+  than its timeout (and resumes when both are fresh again); an e-stop latches a hold until an explicit reset.
+- `SafeCommander.tick()`: one command period: gate, policy proposal, filter, non-finite check.
+
+Why these defaults: PixMC's actions move a joint target by up to 7.5 rad/s, fine in simulation and far beyond
+what is safe next to people. The defaults (0.5 rad/s, 2 rad/s^2, 0.2 rad of tracking error) are conservative;
+raise them only with the robot's own limits and a person at the e-stop.
+"""
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+WAITING, RUNNING, HOLDING, ESTOPPED = "waiting", "running", "holding", "estopped"
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Per-command limits of the commanded joints, each (J,) in command order."""
+    names: tuple[str, ...]
+    lower: np.ndarray
+    upper: np.ndarray
+    max_step: np.ndarray
+    """Largest |command - previous command| (velocity limit x period)."""
+    max_step_change: np.ndarray
+    """Largest |step - previous step| (acceleration limit x period^2); inf: off."""
+    max_tracking_error: float
+    """Largest |command - measured position|; inf: off. Keeps the target from running away from a robot that
+    cannot follow (contact, a slow controller)."""
+
+
+def make_limits(names, lower, upper, rate_hz: float, max_velocity, max_acceleration: float = 0.0,
+                max_step: float = 0.0, margin: float = 0.0, max_tracking_error: float = 0.0) -> JointLimits:
+    """JointLimits from physical figures. lower/upper (J,): the joints' limits; margin: fraction of each range kept
+    clear at both ends; max_velocity: scalar or (J,) per joint (rad/s or m/s); max_acceleration (per s^2), max_step
+    (per command) and max_tracking_error: 0 means no such limit (max_step then follows from velocity alone)."""
+    lower, upper = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
+    if lower.shape != (len(names),) or upper.shape != lower.shape:
+        raise ValueError(f"limits for {len(names)} joints need {len(names)} lower and upper values, "
+                         f"got {lower.shape} and {upper.shape}")
+    if np.any(upper <= lower) or not (np.all(np.isfinite(lower)) and np.all(np.isfinite(upper))):
+        raise ValueError(f"position limits must be finite with upper > lower: lower {lower}, upper {upper}")
+    if not 0.0 <= margin < 0.5:
+        raise ValueError(f"limit margin must be a fraction in [0, 0.5), got {margin}")
+    if rate_hz <= 0:
+        raise ValueError(f"command rate must be positive, got {rate_hz}")
+    velocity = np.broadcast_to(np.asarray(max_velocity, np.float64), lower.shape).copy()
+    if np.any(velocity <= 0) or not np.all(np.isfinite(velocity)):
+        raise ValueError(f"joint velocity limits must be positive and finite, got {velocity}")
+    period = 1.0 / rate_hz
+    step = velocity * period
+    if max_step > 0:
+        step = np.minimum(step, max_step)
+    change = np.full(lower.shape, max_acceleration * period * period if max_acceleration > 0 else np.inf)
+    span = upper - lower
+    return JointLimits(tuple(names), lower + margin * span, upper - margin * span, step, change,
+                       max_tracking_error if max_tracking_error > 0 else np.inf)
+
+
+class SafetyFilter:
+    """desired target -> command within the limits; counts how often each limit changed the command.
+
+    Order: tracking error around the measured position, position limits, acceleration, velocity. The step is
+    taken from the previous command towards the clamped target, so a robot that starts outside the (margin-
+    shrunk) limits is walked back at the velocity limit, never jumped.
+    """
+
+    def __init__(self, limits: JointLimits):
+        self.limits = limits
+        self.previous: np.ndarray | None = None
+        self.previous_step = np.zeros(len(limits.names))
+        self.hits: Counter[str] = Counter()
+
+    def start(self, position: np.ndarray) -> None:
+        """Continue from `position` (the last command or the measured position) at rest."""
+        self.previous = np.array(position, np.float64)
+        self.previous_step = np.zeros(len(self.limits.names))
+
+    def __call__(self, desired: np.ndarray, measured: np.ndarray) -> np.ndarray:
+        if self.previous is None:
+            raise RuntimeError("SafetyFilter.start() must be called before the first command")
+        lim = self.limits
+        target = np.clip(desired, measured - lim.max_tracking_error, measured + lim.max_tracking_error)
+        self._count("tracking", target, desired)
+        clamped = np.clip(target, lim.lower, lim.upper)
+        self._count("position", clamped, target)
+        wanted = clamped - self.previous
+        step = np.clip(wanted, self.previous_step - lim.max_step_change, self.previous_step + lim.max_step_change)
+        self._count("acceleration", step, wanted)
+        limited = np.clip(step, -lim.max_step, lim.max_step)
+        self._count("velocity", limited, step)
+        command = self.previous + limited
+        self.previous, self.previous_step = command, limited
+        return command
+
+    def _count(self, kind: str, after: np.ndarray, before: np.ndarray) -> None:
+        if np.any(np.abs(after - before) > 1e-12):
+            self.hits[kind] += 1
+
+
+class CommandGate:
+    """Whether the policy may command: the watchdog and the latched e-stop.
+
+    evaluate() returns (state, reason): WAITING until both inputs have arrived once; RUNNING while both are
+    fresher than their timeouts; HOLDING when one is stale (resumes by itself when both are fresh again);
+    ESTOPPED from estop() until reset() succeeds, whatever the inputs do.
+    """
+
+    def __init__(self, image_timeout: float, joint_timeout: float):
+        if image_timeout <= 0 or joint_timeout <= 0:
+            raise ValueError(f"input timeouts must be positive, got image {image_timeout}, joints {joint_timeout}")
+        self.image_timeout, self.joint_timeout = image_timeout, joint_timeout
+        self.estop_reason: str | None = None
+        self.estop_input = False
+        self.started = False
+
+    def estop(self, reason: str) -> None:
+        if self.estop_reason is None:
+            self.estop_reason = reason
+
+    def set_estop_input(self, active: bool) -> None:
+        """The e-stop topic's value: True latches; False only allows a later reset()."""
+        self.estop_input = active
+        if active:
+            self.estop(ESTOP_INPUT_REASON)
+
+    def reset(self) -> tuple[bool, str]:
+        if self.estop_input:
+            return False, "e-stop input is still active: release it first"
+        if self.estop_reason is None:
+            return True, "not e-stopped"
+        self.estop_reason = None
+        return True, "e-stop released"
+
+    def evaluate(self, now: float, image_time: float | None, joint_time: float | None) -> tuple[str, str]:
+        if self.estop_reason is not None:
+            return ESTOPPED, self.estop_reason
+        if image_time is None or joint_time is None:
+            missing = [what for what, t in (("camera image", image_time), ("joint state", joint_time)) if t is None]
+            if not self.started:
+                return WAITING, "no " + " or ".join(missing) + " yet"
+            return HOLDING, "lost " + " and ".join(missing)
+        # The reason names the stale input but not its age, so that it stays the same while the hold lasts.
+        stale = [f"{what} older than {timeout} s"
+                 for what, t, timeout in (("camera image", image_time, self.image_timeout),
+                                          ("joint state", joint_time, self.joint_timeout)) if now - t > timeout]
+        if stale:
+            return (HOLDING if self.started else WAITING), "; ".join(stale)
+        self.started = True
+        return RUNNING, ""
+
+
+ESTOP_INPUT_REASON = "e-stop input"
+
+
+@dataclass
+class Tick:
+    """What one command period decided."""
+    command: np.ndarray | None
+    """(J,) positions to send, command order; None: send nothing (no measured position to hold yet)."""
+    state: str
+    reason: str
+    changed: bool
+    """The state or its reason differs from the previous tick (log it)."""
+
+
+class SafeCommander:
+    """One command period at a time: gate -> policy proposal -> safety filter -> finite check -> command.
+
+    While holding (watchdog, e-stop, a non-finite proposal), the command is the measured position taken when the
+    hold began, every period, so the arm stays where it was. Leaving a hold continues from the held position.
+    """
+
+    def __init__(self, limits: JointLimits, gate: CommandGate):
+        self.filter = SafetyFilter(limits)
+        self.gate = gate
+        self.hold_position: np.ndarray | None = None
+        self.state, self.reason = WAITING, ""
+        self.counts: Counter[str] = Counter()
+
+    def tick(self, now: float, image_time: float | None, joint_time: float | None, measured: np.ndarray | None,
+             propose: Callable[[np.ndarray], np.ndarray]) -> Tick:
+        """measured: (J,) latest joint positions (command order) or None; propose(previous command) -> desired
+        (J,) target, may raise or return non-finite values (both hold)."""
+        state, reason = self.gate.evaluate(now, image_time, joint_time)
+        command = None
+        if state == RUNNING:
+            if self.state != RUNNING:
+                self.filter.start(self.hold_position if self.hold_position is not None else measured)
+            try:
+                desired = np.asarray(propose(self.filter.previous), np.float64)
+                command = self.filter(desired, measured) if np.all(np.isfinite(desired)) else None
+                if command is not None and not np.all(np.isfinite(command)):
+                    command = None
+                if command is None:
+                    state, reason = HOLDING, "the policy produced a non-finite target"
+                    self.counts["non_finite"] += 1
+            except Exception as error:  # a failing policy must hold the arm, not crash the node
+                state, reason = HOLDING, f"the policy failed: {type(error).__name__}: {error}"
+                self.counts["policy_errors"] += 1
+        if state == RUNNING:
+            self.hold_position = None
+        else:
+            if self.hold_position is None and measured is not None and state != WAITING:
+                self.hold_position = np.array(measured, np.float64)
+                self.counts["holds"] += 1
+            command = self.hold_position if state != WAITING else None
+        changed = (state, reason) != (self.state, self.reason)
+        self.state, self.reason = state, reason
+        return Tick(command, state, reason, changed)

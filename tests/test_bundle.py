@@ -1,0 +1,128 @@
+"""learner/bundle.py: export from a training run's checkpoint, verified load, refusals, the command line."""
+import json
+import subprocess
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from learner.bundle import BundleError, center_square, export_bundle, load_bundle, urdf_joint_limits
+from learner.checkpoint import load_policy, save_checkpoint
+from learner.encoder import load_encoder
+from learner.actor_critic import ActorCritic, ActorCriticSpec
+from learner.ppo import PPO, PPOConfig
+from learner.train import TrainConfig
+from policy_fixtures import FRANKA_JOINTS, make_run
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("bundle")
+    return export_bundle(make_run(tmp / "run"), tmp / "bundle")
+
+
+def test_bundle_is_self_contained_and_acts_like_the_checkpoint(bundle_dir):
+    assert sorted(p.name for p in bundle_dir.iterdir()) == [
+        "bundle.json", "encoder.safetensors", "manifest.json", "policy.safetensors"]
+    bundle = load_bundle(bundle_dir, precision="fp32", device="cpu")
+    meta = bundle.meta
+    assert meta["format_version"] == 1 and meta["task"] == "FrankaReach"
+    assert bundle.joint_names == FRANKA_JOINTS
+    assert meta["observation"]["velocity_scale"] == 0.1
+    assert meta["action"]["kind"] == "delta_joint_target" and meta["action"]["action_scale"] == 7.5
+    assert meta["action"]["dt"] == pytest.approx(1 / 60)
+    assert meta["action"]["speed_scale"] == [1.0] * 7 + [0.1] * 2
+    assert meta["image"]["crop"] == "center_square" and meta["image"]["size"] == 64
+    assert meta["training"]["train_config"]["encoder"] == "random" and meta["training"]["iteration"] == 3
+    # The limits are the URDF's, which is where the simulator's proprio scaling takes them from.
+    from sim.franka import FRANKA
+    lower, upper = urdf_joint_limits(FRANKA.urdf_path, FRANKA.joints)
+    np.testing.assert_array_equal(bundle.observation.lower, lower)
+    # pybullet_data's panda.urdf: joint 7 to +-2.9671, wider than a real Panda's +-2.8973 (the node's margin).
+    assert lower[6] == pytest.approx(-2.9671) and upper[7] == pytest.approx(0.04)
+
+    # Same embedding as the encoder the run trained with, same action as the checkpoint's policy.
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 256, (48, 80, 3), dtype=np.uint8)  # wider than tall: the centre square is taken
+    embedding = bundle.embed(frame)
+    reference = load_encoder("random", precision="fp32", device="cpu").encode(center_square(frame)[None].copy())[0]
+    np.testing.assert_allclose(embedding, reference, atol=1e-5)
+    q = np.array([0.0, -0.79, 0.0, -2.1, 0.0, 2.09, -2.36, 0.035, 0.035])
+    qd = rng.normal(size=9)
+    proprio = bundle.observation.proprio(q, qd)
+    assert proprio.shape == (18,) and np.all(np.abs(proprio[:9]) <= 1)
+    np.testing.assert_allclose(proprio[9:], 0.1 * qd, rtol=1e-6)
+    policy = load_policy(bundle.meta["provenance"]["checkpoint"])
+    with torch.no_grad():
+        expected = policy.act_deterministic({"embedding": torch.from_numpy(embedding)[None],
+                                             "proprio": torch.from_numpy(proprio)[None]})[0].numpy()
+    np.testing.assert_allclose(bundle.act(embedding, q, qd), expected, atol=1e-6)
+    np.testing.assert_array_equal(bundle.act(embedding, q, qd), bundle.act(embedding, q, qd))  # deterministic
+    np.testing.assert_allclose(bundle.action.delta(np.array([2.0] * 9)), [0.125] * 7 + [0.0125] * 2)
+
+
+def copy_bundle(src: Path, dst: Path) -> Path:
+    dst.mkdir()
+    for p in src.iterdir():
+        (dst / p.name).write_bytes(p.read_bytes())
+    return dst
+
+
+def test_altered_missing_or_extra_files_are_refused(bundle_dir, tmp_path):
+    altered = copy_bundle(bundle_dir, tmp_path / "altered")
+    data = bytearray((altered / "policy.safetensors").read_bytes())
+    data[-1] ^= 1
+    (altered / "policy.safetensors").write_bytes(bytes(data))
+    with pytest.raises(BundleError, match="policy.safetensors does not match its sha256"):
+        load_bundle(altered)
+
+    extra = copy_bundle(bundle_dir, tmp_path / "extra")
+    (extra / "notes.txt").write_text("hi")
+    with pytest.raises(BundleError, match="unlisted file notes.txt"):
+        load_bundle(extra)
+
+    missing = copy_bundle(bundle_dir, tmp_path / "missing")
+    (missing / "encoder.safetensors").unlink()
+    with pytest.raises(BundleError, match="missing encoder.safetensors"):
+        load_bundle(missing)
+
+    future = copy_bundle(bundle_dir, tmp_path / "future")
+    manifest = json.loads((future / "manifest.json").read_text())
+    (future / "manifest.json").write_text(json.dumps({**manifest, "format_version": 2}))
+    with pytest.raises(BundleError, match="format version 2; this precontrol reads version 1"):
+        load_bundle(future)
+
+    with pytest.raises(BundleError, match="has no manifest.json"):
+        load_bundle(tmp_path)
+
+
+def test_export_refuses_oracle_policies_and_non_empty_targets(bundle_dir, tmp_path):
+    run = tmp_path / "oracle_run"
+    ppo = PPO(ActorCritic(ActorCriticSpec("oracle", 9, state_dim=27)), PPOConfig())
+    save_checkpoint(run / "checkpoints" / "iter_000001", ppo,
+                    {"iteration": 1, "global_step": 1, "train_config": asdict(TrainConfig(obs_kind="oracle"))})
+    with pytest.raises(BundleError, match="only 'pixels' policies can be bundled"):
+        export_bundle(run, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(FileExistsError):
+        export_bundle(Path(bundle_dir.parent / "run"), bundle_dir)
+
+
+def test_command_line_export_and_verify(tmp_path):
+    run = make_run(tmp_path / "run", iteration=2)
+    make_run(tmp_path / "run", iteration=5)  # the newest checkpoint is the one exported
+    out = tmp_path / "cli_bundle"
+    result = subprocess.run([sys.executable, "-m", "learner.bundle", "export", "--run", str(run), "--out", str(out)],
+                            cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "task FrankaReach, 9 joints" in result.stdout
+    assert json.loads((out / "bundle.json").read_text())["training"]["iteration"] == 5
+    (out / "bundle.json").write_text((out / "bundle.json").read_text().replace("FrankaReach", "FrankaPick"))
+    result = subprocess.run([sys.executable, "-m", "learner.bundle", "verify", str(out)], cwd=REPO,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1 and "bundle.json does not match its sha256" in result.stderr

@@ -1,0 +1,111 @@
+"""nodes/safety.py: limits, the safety filter, the watchdog / e-stop gate and one command period at a time."""
+import numpy as np
+import pytest
+
+from nodes.safety import (ESTOPPED, HOLDING, RUNNING, WAITING, CommandGate, SafeCommander, SafetyFilter,
+                          make_limits)
+
+NAMES = ("a", "b")
+
+
+def limits(**overrides):
+    figures = dict(lower=[-1.0, 0.0], upper=[1.0, 0.04], rate_hz=50.0, max_velocity=[0.5, 0.05])
+    return make_limits(NAMES, **{**figures, **overrides})
+
+
+def test_make_limits_from_velocity_rate_and_margin():
+    lim = limits(margin=0.1, max_acceleration=2.0, max_tracking_error=0.2)
+    np.testing.assert_allclose(lim.lower, [-0.8, 0.004])
+    np.testing.assert_allclose(lim.upper, [0.8, 0.036])
+    np.testing.assert_allclose(lim.max_step, [0.01, 0.001])       # 0.5 rad/s / 50 Hz
+    np.testing.assert_allclose(lim.max_step_change, [0.0008, 0.0008])  # 2 rad/s^2 / 50^2
+    assert lim.max_tracking_error == 0.2
+    assert np.all(np.isinf(limits().max_step_change)) and np.isinf(limits().max_tracking_error)
+    np.testing.assert_allclose(limits(max_step=0.004).max_step, [0.004, 0.001])  # the tighter of the two
+
+
+@pytest.mark.parametrize("bad", [dict(lower=[1.0, 0.0]), dict(max_velocity=[0.5, 0.0]), dict(rate_hz=0.0),
+                                 dict(margin=0.5), dict(lower=[-1.0]), dict(upper=[np.nan, 1.0])])
+def test_make_limits_refuses_nonsense(bad):
+    with pytest.raises(ValueError):
+        limits(**bad)
+
+
+def test_filter_limits_velocity_and_position_and_counts_hits():
+    f = SafetyFilter(limits())
+    f.start(np.array([0.95, 0.02]))
+    commands = [f(np.array([5.0, -5.0]), measured=np.array([0.95, 0.02])) for _ in range(20)]
+    steps = np.diff(np.vstack([[0.95, 0.02], *commands]), axis=0)
+    assert np.all(np.abs(steps) <= [0.01 + 1e-12, 0.001 + 1e-12])
+    assert commands[-1][0] == 1.0 and commands[-1][1] == 0.0  # reached the limits, never past
+    assert all(-1.0 <= c[0] <= 1.0 and 0.0 <= c[1] <= 0.04 for c in commands)
+    assert f.hits["velocity"] > 0 and f.hits["position"] > 0
+
+
+def test_filter_walks_back_from_outside_the_limits_without_jumping():
+    f = SafetyFilter(limits(margin=0.1))  # lower limit of joint a is -0.8
+    f.start(np.array([-0.9, 0.02]))
+    first = f(np.array([-0.9, 0.02]), measured=np.array([-0.9, 0.02]))
+    assert first[0] == pytest.approx(-0.89)  # one velocity-limited step towards the allowed range
+
+
+def test_filter_limits_acceleration_and_tracking_error():
+    f = SafetyFilter(limits(max_acceleration=2.0, max_tracking_error=0.02))
+    f.start(np.zeros(2))
+    c1 = f(np.array([1.0, 0.0]), measured=np.zeros(2))
+    c2 = f(np.array([1.0, 0.0]), measured=np.zeros(2))
+    assert c1[0] == pytest.approx(0.0008) and c2[0] == pytest.approx(0.0024)  # step grows by <= 0.0008
+    for _ in range(100):
+        c = f(np.array([1.0, 0.0]), measured=np.zeros(2))  # the robot does not follow
+    assert c[0] == pytest.approx(0.02)  # held within the tracking error of the measured position
+    assert f.hits["acceleration"] > 0 and f.hits["tracking"] > 0
+
+
+def test_gate_waits_runs_holds_on_stale_input_and_resumes():
+    gate = CommandGate(image_timeout=0.5, joint_timeout=0.2)
+    assert gate.evaluate(10.0, None, 10.0)[0] == WAITING
+    assert gate.evaluate(10.0, 9.9, 9.95) == (RUNNING, "")
+    state, reason = gate.evaluate(10.7, 10.0, 10.69)
+    assert state == HOLDING and "camera image" in reason and "joint" not in reason
+    state, reason = gate.evaluate(11.0, 10.9, 10.5)
+    assert state == HOLDING and "joint state" in reason
+    assert gate.evaluate(11.0, 10.9, 10.95)[0] == RUNNING
+
+
+def test_gate_estop_latches_until_reset_and_reset_needs_the_input_released():
+    gate = CommandGate(0.5, 0.5)
+    gate.set_estop_input(True)
+    assert gate.evaluate(1.0, 1.0, 1.0)[0] == ESTOPPED
+    assert gate.reset()[0] is False
+    gate.set_estop_input(False)
+    assert gate.evaluate(1.0, 1.0, 1.0)[0] == ESTOPPED  # released input: still latched
+    assert gate.reset() == (True, "e-stop released")
+    assert gate.evaluate(1.0, 1.0, 1.0)[0] == RUNNING
+    gate.estop("service")
+    assert gate.evaluate(1.0, 1.0, 1.0) == (ESTOPPED, "service")
+
+
+def test_commander_holds_measured_position_on_stale_input_and_nan():
+    commander = SafeCommander(limits(), CommandGate(0.5, 0.5))
+    measured = np.array([0.1, 0.02])
+    assert commander.tick(0.0, None, 0.0, measured, lambda prev: prev + 1).command is None  # waiting: nothing
+    tick = commander.tick(0.1, 0.1, 0.1, measured, lambda prev: prev + 1)
+    assert tick.state == RUNNING and tick.changed
+    np.testing.assert_allclose(tick.command, [0.11, 0.021])
+    stale = commander.tick(1.0, 0.1, 1.0, np.array([0.12, 0.02]), lambda prev: prev + 1)
+    assert stale.state == HOLDING and stale.changed
+    np.testing.assert_array_equal(stale.command, [0.12, 0.02])
+    again = commander.tick(1.1, 0.1, 1.1, np.array([0.13, 0.02]), lambda prev: prev + 1)
+    assert not again.changed
+    np.testing.assert_array_equal(again.command, [0.12, 0.02])  # the position when the hold began
+    resumed = commander.tick(1.2, 1.2, 1.2, np.array([0.12, 0.02]), lambda prev: prev + 1)
+    np.testing.assert_allclose(resumed.command, [0.13, 0.021])  # continues from the held position
+    nan = commander.tick(1.3, 1.3, 1.3, np.array([0.13, 0.021]), lambda prev: prev * np.nan)
+    assert nan.state == HOLDING and "non-finite" in nan.reason
+    np.testing.assert_array_equal(nan.command, [0.13, 0.021])
+    assert commander.counts["non_finite"] == 1
+
+    def broken(prev):
+        raise RuntimeError("boom")
+    failed = commander.tick(1.4, 1.4, 1.4, np.array([0.13, 0.021]), broken)
+    assert failed.state == HOLDING and "boom" in failed.reason and np.all(np.isfinite(failed.command))
