@@ -238,6 +238,7 @@ def _train_loop(cfg: TrainConfig, ppo: PPO, env, to_policy_obs: PolicyObservatio
         with torch.no_grad():
             next_value = ppo.actor_critic.value(policy_obs)
         batch = storage.batch(next_value, ppo_cfg.gamma, ppo_cfg.gae_lambda, ppo_cfg.bootstrap_on_timeout)
+        collected = time.perf_counter()
         losses = ppo.update(batch)
         elapsed = time.perf_counter() - started
         state["iteration"] += 1
@@ -245,7 +246,8 @@ def _train_loop(cfg: TrainConfig, ppo: PPO, env, to_policy_obs: PolicyObservatio
         state["train_seconds"] += elapsed
 
         row = {"global_step": state["global_step"], "iteration": state["iteration"], **episodes.means(), **losses,
-               "charts/SPS": steps_per_iteration / elapsed, "time/train_seconds": state["train_seconds"]}
+               "charts/SPS": steps_per_iteration / elapsed, "time/rollout_seconds": collected - started,
+               "time/update_seconds": elapsed - (collected - started), "time/train_seconds": state["train_seconds"]}
         if cfg.eval_every and state["iteration"] % cfg.eval_every == 0:
             result = _evaluate(cfg, ppo, to_policy_obs, make_env, image_size)
             row["eval/success_rate"], row["eval/episodic_return"] = result.success_rate, result.mean_return
