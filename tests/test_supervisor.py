@@ -1,5 +1,6 @@
 """deploy/supervisor.py with real processes: restart after kill -9, restart limit, stop escalation, the
 run directory and environment, role selection for one machine of a multi-machine run."""
+import dataclasses
 import json
 import os
 import signal
@@ -195,3 +196,14 @@ def test_backoff_doubles_caps_and_resets_after_a_stable_run(tmp_path):
     process.restarts = 10
     assert not supervisor.on_exit(process, 1), "restart limit not enforced"
     assert supervisor.on_exit(process, 0) and process.finished
+
+
+def test_example_config_loads_and_lists_the_graph():
+    from deploy.config import load_run_config, role_of, run_processes
+    config = load_run_config(REPO / "deploy" / "run_config.example.toml")
+    pixels = run_processes(config)
+    assert {"sim0", "sim1", "actor0", "actor1", "learner", "recorder"} <= set(pixels)
+    assert any(role_of(name) == "encoder" for name in pixels)
+    oracle = run_processes(dataclasses.replace(config, obs_kind="oracle", recorder=False))
+    assert sorted(oracle) == ["actor0", "actor1", "learner", "sim0", "sim1"]
+    assert "image_size:=0" in oracle["sim0"]
