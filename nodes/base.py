@@ -15,7 +15,7 @@ from typing import Any, TypeVar
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
@@ -84,18 +84,20 @@ class PrecontrolNode(Node):
                                         qos)
 
 
-def run_node(node_factory: Callable[[], Node], args: list[str] | None = None) -> int:
-    """Init rclpy, build the node, spin until SIGINT/SIGTERM or rclpy shutdown, clean up; returns the exit
-    code (0 for a signal). Usage: `sys.exit(run_node(MyNode))` in the role module's main().
+def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
+             executor_type: Callable[[], Executor] = EventsExecutor) -> int:
+    """Init rclpy, build the node, spin until SIGINT/SIGTERM or rclpy shutdown (a node that is done calls
+    rclpy.try_shutdown()), clean up; returns the exit code (0). Usage: `sys.exit(run_node(MyNode))`.
 
-    EventsExecutor receives several times faster than the default executor; its spin() ignores signals,
-    so the loop spins once at a time and checks rclpy.ok(), which rclpy's signal handlers clear.
+    EventsExecutor receives several times faster than the default executor, but in this rclpy it cannot call
+    two-argument (message info) callbacks: such nodes pass executor_type=SingleThreadedExecutor. Its spin()
+    ignores signals, so the loop spins once at a time and checks rclpy.ok(), which the signal handlers clear.
     """
     rclpy.init(args=sys.argv if args is None else args)
     node = None
     try:
         node = node_factory()
-        executor = EventsExecutor()
+        executor = executor_type()
         executor.add_node(node)
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.1)

@@ -11,11 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from sensor_msgs.msg import Image
 
 from listener import Listener
 from msgs_py.image import numpy_to_image
-from nodes.base import declare_config
+from nodes.base import PrecontrolNode, declare_config, run_node
 from nodes.graph import STEP_QOS
 
 TALKER = Path(__file__).with_name("talker_node.py")
@@ -115,3 +117,25 @@ def test_declare_config_defaults_and_overrides():
         node.destroy_node()
     finally:
         rclpy.shutdown(context=context)
+
+
+class FinishingNode(PrecontrolNode):
+    """Ends its own process after three timer ticks, as the learner does when training is done."""
+
+    def __init__(self):
+        super().__init__("finishing", ExampleConfig)
+        self.ticks = 0
+        self.create_timer(0.01, self.tick)
+
+    def tick(self):
+        self.ticks += 1
+        if self.ticks == 3:
+            rclpy.try_shutdown()
+
+
+@pytest.mark.parametrize("executor_type", [EventsExecutor, SingleThreadedExecutor])
+def test_run_node_returns_when_the_node_shuts_down(executor_type):
+    nodes = []
+    assert run_node(lambda: nodes.append(FinishingNode()) or nodes[0], args=[], executor_type=executor_type) == 0
+    assert nodes[0].ticks == 3
+    assert not rclpy.ok()
