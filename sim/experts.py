@@ -169,14 +169,15 @@ class PickController(Controller):
                 self.goto("descend")
         elif self.phase == "descend":
             action, d = self.move(obj, self.orientation, hand_open=True)
-            if d < POSITION_TOLERANCE / 2:
+            if d < POSITION_TOLERANCE:
                 self.goto("close")
         elif self.phase == "close":
             action, _ = self.move(obj, self.orientation, hand_open=False)
             if self.phase_steps >= CLOSE_STEPS:
                 self.goto("lift")
         else:
-            action, _ = self.move(self.lift_target(obj), self.orientation, hand_open=False)
+            # Free orientation: goals high and far from the base are out of reach with the hand pointing down.
+            action, _ = self.move(self.lift_target(obj), None, hand_open=False)
             if obj[2] < self.task.object_z_init + 0.005 and self.phase_steps > 30:
                 self.goto("hover")  # the cube slipped back onto the table: try again
         return action
@@ -198,7 +199,7 @@ class CabinetController(Controller):
                 self.goto("advance")
         elif self.phase == "advance":
             action, d = self.move(handle, self.ORIENTATION, hand_open=True)
-            if d < POSITION_TOLERANCE / 2:
+            if d < POSITION_TOLERANCE:
                 self.goto("close")
         elif self.phase == "close":
             action, _ = self.move(handle, self.ORIENTATION, hand_open=False)
