@@ -1,0 +1,123 @@
+"""The actor-learner graph in real processes over real DDS with real PyBullet (oracle FrankaReach, small):
+it trains (versions increase, metrics and evaluation written), every action answers the step it was computed
+for, and a SIGKILLed sim node is restarted by the supervisor while the learner carries on."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from learner.metrics import read_metrics
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def small_graph(tmp_path: Path, total_steps: int, **overrides) -> Path:
+    """Two sim nodes x 3 envs, chunks of 8 steps, an update per 96 samples."""
+    config = {
+        "task": "FrankaReach", "obs_kind": "oracle", "num_sim_nodes": 2, "envs_per_sim_node": 3,
+        "domain_id": int(os.environ["ROS_DOMAIN_ID"]), "stop_timeout_s": 5.0,
+        "learner": {"total_steps": total_steps, "samples_per_update": 96, "num_minibatches": 2, "num_epochs": 2,
+                    "checkpoint_every": 2, "eval_episodes": 2, "eval_envs": 2},
+        "parameters": {"actor": {"horizon": 8, "diagnostics_period_s": 1.0},
+                       "sim": {"diagnostics_period_s": 1.0, "publish_views": False}},
+        "restart": {"backoff_s": 0.5},
+        **overrides}
+    path = tmp_path / "run.json"
+    path.write_text(json.dumps(config))
+    return path
+
+
+def start(config: Path, run_dir: Path) -> subprocess.Popen:
+    env = {k: v for k, v in os.environ.items() if k != "_ROS_WHEELS_BOOTSTRAP_COMPLETE"}
+    return subprocess.Popen([sys.executable, "-m", "deploy.supervisor", "--config", str(config), "--run-dir",
+                             str(run_dir)], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def finish(supervisor: subprocess.Popen, timeout: float) -> str:
+    try:
+        return supervisor.communicate(timeout=timeout)[0]
+    except subprocess.TimeoutExpired:
+        supervisor.send_signal(signal.SIGINT)
+        output = supervisor.communicate(timeout=30)[0]
+        pytest.fail(f"run not finished after {timeout} s:\n{output}")
+
+
+def wait_for(condition, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.2)
+    return condition()
+
+
+def diagnostics(run_dir: Path, source: str) -> dict:
+    return json.loads((run_dir / "metrics" / "diagnostics" / f"{source}.json").read_text())
+
+
+def rows(run_dir: Path) -> list[dict]:
+    path = run_dir / "metrics" / "metrics.jsonl"
+    return read_metrics(path) if path.exists() else []
+
+
+def events(run_dir: Path) -> list[dict]:
+    path = run_dir / "events.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
+def test_oracle_graph_trains_with_exact_pairing(tmp_path):
+    run_dir = tmp_path / "run"
+    output = finish(start(small_graph(tmp_path, total_steps=480), run_dir), timeout=180)
+    assert "exit learner returncode=0" in output, output
+
+    metrics = rows(run_dir)
+    assert [r["version"] for r in metrics] == [1, 2, 3, 4, 5], output
+    assert metrics[-1]["global_step"] >= 480
+    assert all(r["policy_lag/max"] <= 2 for r in metrics)
+    assert (run_dir / "metrics" / "metrics.csv").read_text().startswith("global_step,")
+    assert (run_dir / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
+    final = json.loads((run_dir / "eval.json").read_text())["final (deterministic)"]
+    assert final["episodes"] == 2 and final["env_steps"] >= 480
+    assert (run_dir / "checkpoints" / "iter_000005.safetensors").exists()
+    assert any(p.suffix == ".mcap" for p in (run_dir / "bag").iterdir())
+
+    for k in range(2):
+        sim = diagnostics(run_dir, f"sim{k}_sim")
+        assert sim["counters/actions_applied"] > 20
+        assert sim.get("counters/action_mismatches", 0) == 0   # every action answered its own step
+        actor = diagnostics(run_dir, f"actor{k}")
+        assert actor["counters/chunks_sent"] >= 1 and actor["gauges/policy_version"] >= 4
+        assert actor.get("counters/stale_frames", 0) == 0 and actor.get("counters/weights_rejected", 0) == 0
+        assert not any(name.startswith("malformed/") for name in sim | actor)
+    learner = diagnostics(run_dir, "learner")
+    assert learner["counters/chunks_accepted"] >= 480 // 24
+
+
+def test_killed_sim_node_is_restarted_and_learning_goes_on(tmp_path):
+    run_dir = tmp_path / "run"
+    supervisor = start(small_graph(tmp_path, total_steps=100_000), run_dir)
+    try:
+        assert wait_for(lambda: len(rows(run_dir)) >= 1, 90), "no update before the kill"
+        sim0 = next(e["pid"] for e in events(run_dir) if e["event"] == "start" and e["process"] == "sim0")
+        os.kill(sim0, signal.SIGKILL)
+        assert wait_for(lambda: sum(e["event"] == "start" and e["process"] == "sim0" for e in events(run_dir)) == 2,
+                        30), "sim0 was not restarted"
+        restarted_at = time.time()
+        # The learner goes on updating, and the restarted sim node is driven again.
+        version_at_restart = rows(run_dir)[-1]["version"]
+        assert wait_for(lambda: rows(run_dir)[-1]["version"] >= version_at_restart + 3, 90)
+        assert wait_for(lambda: diagnostics(run_dir, "sim0_sim").get("counters/actions_applied", 0) > 20
+                        and (run_dir / "metrics" / "diagnostics" / "sim0_sim.json").stat().st_mtime > restarted_at,
+                        30)
+    finally:
+        supervisor.send_signal(signal.SIGINT)
+        output = finish(supervisor, timeout=60)
+    assert supervisor.returncode == 0, output
+    assert not any(e["event"] == "give_up" for e in events(run_dir))
+    assert sum(e["event"] == "start" and e["process"] == "learner" for e in events(run_dir)) == 1
