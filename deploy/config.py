@@ -55,8 +55,13 @@ class RunConfig:
     """base seed; sim node k uses seed + k"""
     learner: dict[str, Any] = field(default_factory=dict)
     """ROS parameters passed to the learner node (its PPO settings and the like)"""
-    recorder: bool = False
-    """start the recorder node (MCAP of the run's topics into the run directory)"""
+    recorder: bool = True
+    """start the recorder node (MCAP of the run's light topics into <run>/bag: metrics, one env's joint states
+    and actions; images and weights stay out, they would fill the disk)"""
+    parameters: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """extra ROS parameters by role ("sim", "encoder", "actor", "recorder"), over those the run sets"""
+    finish_with: list[str] = field(default_factory=lambda: ["learner"])
+    """processes (names or roles) whose clean exit (0) ends the run; [] = when every process has exited"""
     graph: bool = True
     """start the actor-learner graph (sim, encoder, actor, learner, recorder); false: only `processes`"""
     processes: dict[str, list[str]] = field(default_factory=dict)
@@ -127,23 +132,35 @@ def _node(module: str, name: str, namespace: str, parameters: dict[str, Any]) ->
 
 def run_processes(config: RunConfig) -> dict[str, list[str]]:
     """Process name -> argv for the whole run (all machines). The node parameters are the contract with
-    the role modules (DESIGN.md, "deploy/")."""
+    the role modules (DESIGN.md, "deploy/"). "{run_dir}" in an argument is the run directory (supervisor)."""
     processes = {}
+    extra = config.parameters
     if config.graph:
         pixels = config.obs_kind == "pixels"
-        for k in range(config.num_sim_nodes):
-            namespace = f"/sim{k}"
+        namespaces = [f"/sim{k}" for k in range(config.num_sim_nodes)]
+        for k, namespace in enumerate(namespaces):
             processes[f"sim{k}"] = _node("sim_node", "sim", namespace, {
                 "task": config.task, "num_envs": config.envs_per_sim_node,
-                "image_size": config.image_size if pixels else 0, "seed": config.seed + k})
-            if pixels:
-                processes[f"encoder{k}"] = _node("encoder_node", "encoder", namespace, {"encoder": config.encoder})
+                "image_size": config.image_size if pixels else 0, "seed": config.seed + 1000 * k,
+                "send_state": not pixels, **extra.get("sim", {})})
             processes[f"actor{k}"] = _node("actor_node", "actor", namespace, {
-                "actor_id": f"actor{k}", "obs_kind": config.obs_kind})
+                "actor_id": f"actor{k}", "obs_kind": config.obs_kind, "seed": config.seed + k,
+                **extra.get("actor", {})})
+        if pixels and namespaces:
+            # One encoder for all sim nodes of this machine: it batches their images into one forward pass.
+            processes["encoder"] = _node("encoder_node", "encoder", "", {
+                "encoder": config.encoder, "sim_namespaces": namespaces, **extra.get("encoder", {})})
         processes["learner"] = _node("learner_node", "learner", "", {
-            "task": config.task, "obs_kind": config.obs_kind, **config.learner})
+            "task": config.task, "obs_kind": config.obs_kind, "encoder": config.encoder,
+            "image_size": config.image_size, "seed": config.seed, **config.learner})
         if config.recorder:
-            processes["recorder"] = _node("recorder_node", "recorder", "", {})
+            # Topic names as nodes/graph.py makes them (not imported: it would pull rclpy into the supervisor).
+            topics = ["/precontrol/metrics:precontrol_interfaces/msg/TrainingMetrics"]
+            if namespaces:
+                topics += [f"{namespaces[0]}/env0/joint_states:sensor_msgs/msg/JointState",
+                           f"{namespaces[0]}/actions:precontrol_interfaces/msg/ActionBatch"]
+            processes["recorder"] = _node("recorder_node", "recorder", "", {
+                "output_dir": "{run_dir}/bag", "all_topics": False, "topics": topics, **extra.get("recorder", {})})
     for name, argv in config.processes.items():
         processes[name] = [sys.executable if arg == "{python}" else arg for arg in argv]
     return processes

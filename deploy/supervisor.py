@@ -49,7 +49,7 @@ def make_run_dir(config: RunConfig, run_dir: Path | None = None) -> Path:
     if run_dir is None:
         name = config.name or f"{datetime.now(timezone.utc):%Y%m%d-%H%M%S}-{config.task}"
         run_dir = Path(config.runs_dir if Path(config.runs_dir).is_absolute() else REPO / config.runs_dir) / name
-    run_dir = Path(run_dir)
+    run_dir = Path(run_dir).resolve()  # processes run in the repository root, not in the caller's directory
     for sub in ("logs", "ros_log", "metrics"):
         (run_dir / sub).mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2) + "\n")
@@ -84,9 +84,11 @@ def run_environment(config: RunConfig, run_dir: Path, domain_id: int) -> dict[st
 
 class Supervisor:
     def __init__(self, processes: dict[str, list[str]], run_dir: Path, env: dict[str, str],
-                 restart: RestartPolicy, stop_timeout_s: float):
-        self.processes = [Process(name, argv) for name, argv in processes.items()]
+                 restart: RestartPolicy, stop_timeout_s: float, finish_with: list[str] = ()):
+        self.processes = [Process(name, [arg.replace("{run_dir}", str(run_dir)) for arg in argv])
+                          for name, argv in processes.items()]
         self.run_dir, self.env, self.restart, self.stop_timeout_s = run_dir, env, restart, stop_timeout_s
+        self.finish_with = set(finish_with)
         self.stop_requested = False
 
     def event(self, event: str, process: Process | None = None, **details) -> None:
@@ -148,6 +150,10 @@ class Supervisor:
                     self.start(process)
             if all(process.finished for process in self.processes):
                 break
+            if any(p.finished and (p.name in self.finish_with or role_of(p.name) in self.finish_with)
+                   for p in self.processes):
+                self.event("finished", reason="a finish_with process is done")
+                break
             time.sleep(POLL_S)
         self.stop_all("signal" if self.stop_requested else "end")
         return 0 if healthy else 1
@@ -202,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = make_run_dir(dataclasses.replace(config, domain_id=domain_id), args.run_dir)
     env = run_environment(config, run_dir, domain_id)
     print(f"[supervisor] run directory {run_dir}, ROS_DOMAIN_ID={domain_id}", flush=True)
-    return Supervisor(processes, run_dir, env, config.restart, config.stop_timeout_s).run()
+    return Supervisor(processes, run_dir, env, config.restart, config.stop_timeout_s, config.finish_with).run()
 
 
 if __name__ == "__main__":
