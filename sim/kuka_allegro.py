@@ -73,10 +73,6 @@ ARM_SHAPES = (
     ("capsule", (0.06, 0.06), (0, 0.03, 0), ALONG_Y, ORANGE),
     ("cylinder", (0.05, 0.055), (0, 0, 0.0175), (0, 0, 0), GREY),
 )
-ARM_ARMATURE = 0.3
-"""Inertia (kg m^2) added about each arm joint's axis (the child link's z): the reflected inertia of the
-iiwa's geared motors. Without it the wrist joints carry only ~0.005 kg m^2 and the explicit 240 Hz PD law
-(sim.robot) diverges for any useful damping: stability needs damping * dt / inertia < 2."""
 FLANGE_Z = 0.045
 """Height of link 7's flange face above its joint frame (top of the stock link_7 mesh)."""
 
@@ -86,6 +82,9 @@ PALM_SIZE = (0.0408, 0.113, 0.095)
 PALM_CENTRE = (-0.0093, 0, -0.0475)
 MOUNT_PLATE = (0.045, 0.01)
 """Radius and thickness of the plate between flange and palm (the real hand's wrist adapter)."""
+PALM_OFFSET = 0.02
+"""How far the mount shifts the palm off the flange axis towards the palm side (PixMC's mount: ~2 cm). It
+gives the wrist (6 cm radius) clearance over the table when the palm faces down on an object there."""
 PHALANX_SECTION = (0.0196, 0.0275)
 FINGERTIP_RADIUS = 0.012
 FINGER_LENGTHS = (0.0164, 0.054, 0.0384, 0.0267)
@@ -106,9 +105,11 @@ HAND_EFFORT = 0.7
 """Joint torque limit (N m) of the Allegro's motors (PixMC's value for its Kuka hand)."""
 HAND_VELOCITY = 6.283
 
-GRASP_POINT = (0.04, 0.0, -0.015)
-"""Grasp point in the palm frame: where a ~5 cm object's centre sits in a power grasp, in front of the palm
-below the knuckles, between the closed fingertips and the thumb."""
+GRASP_POINT = ((0.04, 0.0, -0.015), (HALF_PI, 0.0, HALF_PI))
+"""Grasp point in the palm frame (xyz, rpy): where a ~5 cm object's centre sits in a power grasp, in front of
+the palm below the knuckles, between the closed fingertips and the thumb. Its axes follow the Franka grasp
+frame's convention, so the same orientation targets serve both robots: z = approach (out of the palm),
+y = the axis along which fingers and thumb close on the object (the palm's finger direction), x = y cross z."""
 CAMERA_TILT = math.radians(60)
 """How far the view is turned from the palm normal towards the fingers."""
 CAMERA_POSE = ((0.06, 0.0, -0.12), (-(HALF_PI - CAMERA_TILT), 0.0, -HALF_PI))
@@ -245,8 +246,6 @@ def build_urdf() -> str:
              '<robot name="kuka_allegro">']
     for i in range(8):
         mass, com, inertia = ARM_INERTIALS[i]
-        if i > 0:
-            inertia = tuple(i + ARM_ARMATURE for i in inertia)
         parts.append(_link(f"iiwa_link_{i}", mass, com, inertia, [ARM_SHAPES[i]]))
         if i < 7:
             xyz, rpy, limit, effort = ARM_JOINT_FRAMES[i]
@@ -254,16 +253,16 @@ def build_urdf() -> str:
                                 (-limit, limit), effort, velocity=10.0, damping=0.5))
     # Palm: its wrist face rests on the mount plate, which rests on the flange.
     palm_z = FLANGE_Z + MOUNT_PLATE[1] + PALM_SIZE[2]
-    parts.append(_joint("palm_joint", "iiwa_link_7", PALM_LINK, (0, 0, palm_z)))
+    parts.append(_joint("palm_joint", "iiwa_link_7", PALM_LINK, (PALM_OFFSET, 0, palm_z)))
     palm_mass = 0.4
-    plate = ("cylinder", MOUNT_PLATE, (0, 0, -PALM_SIZE[2] - MOUNT_PLATE[1] / 2), (0, 0, 0), GREY)
+    plate = ("cylinder", MOUNT_PLATE, (-PALM_OFFSET, 0, -PALM_SIZE[2] - MOUNT_PLATE[1] / 2), (0, 0, 0), GREY)
     palm = ("box", PALM_SIZE, PALM_CENTRE, (0, 0, 0), PALM_GREY)
     parts.append(_link(PALM_LINK, palm_mass, PALM_CENTRE, _shape_inertia("box", PALM_SIZE, palm_mass),
                        [palm, plate], friction=1.0))
     for finger in FINGER_BASES:
         parts += _long_finger(finger)
     parts += _thumb()
-    parts.append(_joint("grasp_point_joint", PALM_LINK, GRASP_LINK, GRASP_POINT))
+    parts.append(_joint("grasp_point_joint", PALM_LINK, GRASP_LINK, *GRASP_POINT))
     parts.append(_frame_link(GRASP_LINK))
     parts.append(_joint("wrist_camera_joint", PALM_LINK, CAMERA_LINK, CAMERA_POSE[0], CAMERA_POSE[1]))
     parts.append(_frame_link(CAMERA_LINK))
@@ -300,12 +299,12 @@ KUKA_ALLEGRO = RobotSpec(
     camera_link=CAMERA_LINK,
     ee_link=GRASP_LINK,
     fingertip_links=FINGERTIP_LINKS,
-    arm_stiffness=800.0,
-    arm_damping=80.0,
+    arm_stiffness=400.0,
+    arm_damping=20.0,
     hand_stiffness=600.0,
     hand_damping=15.0,
     arm_speed_scale=1.0,
-    hand_speed_scale=0.1,
+    hand_speed_scale=1.0,
     hand_effort=HAND_EFFORT,
     camera_offset=(0.0, 0.0, 0.0),
     camera_forward=(0.0, 0.0, 1.0),

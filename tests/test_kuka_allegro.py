@@ -41,12 +41,12 @@ def robot(client):
     return r
 
 
-def control_step(robot: Robot, target) -> None:
-    """One 60 Hz control step the way the tasks run it: set the target, 4 substeps of the arm PD."""
-    robot.target = np.array(target, dtype=np.float64)
-    robot._command_hand()
+def control_step(robot: Robot, target, before_substep=lambda: None) -> None:
+    """One 60 Hz control step the way the tasks run it: move the drive target (here straight to `target`),
+    then 4 substeps of 240 Hz physics."""
+    robot.set_delta_target((np.asarray(target) - robot.target) / robot.speed_scale, dt=1.0, action_scale=1.0)
     for _ in range(CONTROL_SUBSTEPS):
-        robot.apply_arm_pd()
+        before_substep()
         pb.stepSimulation(physicsClientId=robot.client)
 
 
@@ -160,11 +160,7 @@ def test_closing_the_hand_grasps_a_5cm_cube_with_at_least_3_fingers(client, robo
     # Now the cube gets its weight (the world has no gravity): the grasp must hold it for 1 s.
     held_at = scene.body_position(client, cube)
     for _ in range(60):
-        robot.target = target
-        for _ in range(CONTROL_SUBSTEPS):
-            scene.apply_weight(client, cube, cube_mass)
-            robot.apply_arm_pd()
-            pb.stepSimulation(physicsClientId=client)
+        control_step(robot, target, before_substep=lambda: scene.apply_weight(client, cube, cube_mass))
     assert np.linalg.norm(scene.body_position(client, cube) - held_at) < 0.02
 
 

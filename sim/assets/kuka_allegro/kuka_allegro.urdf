@@ -14,7 +14,7 @@
     <dynamics damping="0.5"/>
   </joint>
   <link name="iiwa_link_1">
-    <inertial><origin xyz="0 -0.03 0.12"/><mass value="4"/><inertia ixx="0.4" ixy="0" ixz="0" iyy="0.39" iyz="0" izz="0.32"/></inertial>
+    <inertial><origin xyz="0 -0.03 0.12"/><mass value="4"/><inertia ixx="0.1" ixy="0" ixz="0" iyy="0.09" iyz="0" izz="0.02"/></inertial>
     <visual><origin xyz="0 0 0.105" rpy="0 0 0"/><geometry><capsule radius="0.07" length="0.19"/></geometry><material name="iiwa_link_1_capsule_colour"><color rgba="1.0 0.42 0.04 1"/></material></visual>
     <collision><origin xyz="0 0 0.105" rpy="0 0 0"/><geometry><capsule radius="0.07" length="0.19"/></geometry></collision>
   </link>
@@ -26,7 +26,7 @@
     <dynamics damping="0.5"/>
   </joint>
   <link name="iiwa_link_2">
-    <inertial><origin xyz="0.0003 0.059 0.042"/><mass value="4"/><inertia ixx="0.35" ixy="0" ixz="0" iyy="0.318" iyz="0" izz="0.344"/></inertial>
+    <inertial><origin xyz="0.0003 0.059 0.042"/><mass value="4"/><inertia ixx="0.05" ixy="0" ixz="0" iyy="0.018" iyz="0" izz="0.044"/></inertial>
     <visual><origin xyz="0 0.1 0" rpy="1.570796327 0 0"/><geometry><capsule radius="0.07" length="0.19"/></geometry><material name="iiwa_link_2_capsule_colour"><color rgba="1.0 0.42 0.04 1"/></material></visual>
     <collision><origin xyz="0 0.1 0" rpy="1.570796327 0 0"/><geometry><capsule radius="0.07" length="0.19"/></geometry></collision>
   </link>
@@ -38,7 +38,7 @@
     <dynamics damping="0.5"/>
   </joint>
   <link name="iiwa_link_3">
-    <inertial><origin xyz="0 0.03 0.13"/><mass value="3"/><inertia ixx="0.38" ixy="0" ixz="0" iyy="0.375" iyz="0" izz="0.31"/></inertial>
+    <inertial><origin xyz="0 0.03 0.13"/><mass value="3"/><inertia ixx="0.08" ixy="0" ixz="0" iyy="0.075" iyz="0" izz="0.01"/></inertial>
     <visual><origin xyz="0 0 0.11" rpy="0 0 0"/><geometry><capsule radius="0.065" length="0.2"/></geometry><material name="iiwa_link_3_capsule_colour"><color rgba="1.0 0.42 0.04 1"/></material></visual>
     <collision><origin xyz="0 0 0.11" rpy="0 0 0"/><geometry><capsule radius="0.065" length="0.2"/></geometry></collision>
   </link>
@@ -50,7 +50,7 @@
     <dynamics damping="0.5"/>
   </joint>
   <link name="iiwa_link_4">
-    <inertial><origin xyz="0 0.067 0.034"/><mass value="2.7"/><inertia ixx="0.33" ixy="0" ixz="0" iyy="0.31" iyz="0" izz="0.329"/></inertial>
+    <inertial><origin xyz="0 0.067 0.034"/><mass value="2.7"/><inertia ixx="0.03" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.029"/></inertial>
     <visual><origin xyz="0 0.09 0" rpy="1.570796327 0 0"/><geometry><capsule radius="0.065" length="0.17"/></geometry><material name="iiwa_link_4_capsule_colour"><color rgba="1.0 0.42 0.04 1"/></material></visual>
     <collision><origin xyz="0 0.09 0" rpy="1.570796327 0 0"/><geometry><capsule radius="0.065" length="0.17"/></geometry></collision>
   </link>
@@ -62,7 +62,7 @@
     <dynamics damping="0.5"/>
   </joint>
   <link name="iiwa_link_5">
-    <inertial><origin xyz="0.0001 0.021 0.076"/><mass value="1.7"/><inertia ixx="0.32" ixy="0" ixz="0" iyy="0.318" iyz="0" izz="0.305"/></inertial>
+    <inertial><origin xyz="0.0001 0.021 0.076"/><mass value="1.7"/><inertia ixx="0.02" ixy="0" ixz="0" iyy="0.018" iyz="0" izz="0.005"/></inertial>
     <visual><origin xyz="0 0 0.11" rpy="0 0 0"/><geometry><capsule radius="0.06" length="0.2"/></geometry><material name="iiwa_link_5_capsule_colour"><color rgba="1.0 0.42 0.04 1"/></material></visual>
     <collision><origin xyz="0 0 0.11" rpy="0 0 0"/><geometry><capsule radius="0.06" length="0.2"/></geometry></collision>
   </link>
@@ -74,7 +74,7 @@
     <dynamics damping="0.5"/>
   </joint>
   <link name="iiwa_link_6">
-    <inertial><origin xyz="0 0.0006 0.0004"/><mass value="1.8"/><inertia ixx="0.305" ixy="0" ixz="0" iyy="0.3036" iyz="0" izz="0.3047"/></inertial>
+    <inertial><origin xyz="0 0.0006 0.0004"/><mass value="1.8"/><inertia ixx="0.005" ixy="0" ixz="0" iyy="0.0036" iyz="0" izz="0.0047"/></inertial>
     <visual><origin xyz="0 0.03 0" rpy="1.570796327 0 0"/><geometry><capsule radius="0.06" length="0.06"/></geometry><material name="iiwa_link_6_capsule_colour"><color rgba="1.0 0.42 0.04 1"/></material></visual>
     <collision><origin xyz="0 0.03 0" rpy="1.570796327 0 0"/><geometry><capsule radius="0.06" length="0.06"/></geometry></collision>
   </link>
@@ -86,20 +86,20 @@
     <dynamics damping="0.5"/>
   </joint>
   <link name="iiwa_link_7">
-    <inertial><origin xyz="0 0 0.02"/><mass value="0.3"/><inertia ixx="0.301" ixy="0" ixz="0" iyy="0.301" iyz="0" izz="0.301"/></inertial>
+    <inertial><origin xyz="0 0 0.02"/><mass value="0.3"/><inertia ixx="0.001" ixy="0" ixz="0" iyy="0.001" iyz="0" izz="0.001"/></inertial>
     <visual><origin xyz="0 0 0.0175" rpy="0 0 0"/><geometry><cylinder radius="0.05" length="0.055"/></geometry><material name="iiwa_link_7_cylinder_colour"><color rgba="0.55 0.55 0.55 1"/></material></visual>
     <collision><origin xyz="0 0 0.0175" rpy="0 0 0"/><geometry><cylinder radius="0.05" length="0.055"/></geometry></collision>
   </link>
   <joint name="palm_joint" type="fixed">
     <parent link="iiwa_link_7"/><child link="palm_link"/>
-    <origin xyz="0 0 0.15" rpy="0 0 0"/>
+    <origin xyz="0.02 0 0.15" rpy="0 0 0"/>
   </joint>
   <link name="palm_link">
     <inertial><origin xyz="-0.0093 0 -0.0475"/><mass value="0.4"/><inertia ixx="0.000726467" ixy="0" ixz="0" iyy="0.000356321" iyz="0" izz="0.000481121"/></inertial>
     <visual><origin xyz="-0.0093 0 -0.0475" rpy="0 0 0"/><geometry><box size="0.0408 0.113 0.095"/></geometry><material name="palm_link_box_colour"><color rgba="0.32 0.32 0.34 1"/></material></visual>
     <collision><origin xyz="-0.0093 0 -0.0475" rpy="0 0 0"/><geometry><box size="0.0408 0.113 0.095"/></geometry></collision>
-    <visual><origin xyz="0 0 -0.1" rpy="0 0 0"/><geometry><cylinder radius="0.045" length="0.01"/></geometry><material name="palm_link_cylinder_colour"><color rgba="0.55 0.55 0.55 1"/></material></visual>
-    <collision><origin xyz="0 0 -0.1" rpy="0 0 0"/><geometry><cylinder radius="0.045" length="0.01"/></geometry></collision>
+    <visual><origin xyz="-0.02 0 -0.1" rpy="0 0 0"/><geometry><cylinder radius="0.045" length="0.01"/></geometry><material name="palm_link_cylinder_colour"><color rgba="0.55 0.55 0.55 1"/></material></visual>
+    <collision><origin xyz="-0.02 0 -0.1" rpy="0 0 0"/><geometry><cylinder radius="0.045" length="0.01"/></geometry></collision>
     <contact><lateral_friction value="1"/></contact>
   </link>
   <joint name="index_joint_0" type="revolute">
@@ -352,7 +352,7 @@
   </link>
   <joint name="grasp_point_joint" type="fixed">
     <parent link="palm_link"/><child link="grasp_point"/>
-    <origin xyz="0.04 0 -0.015" rpy="0 0 0"/>
+    <origin xyz="0.04 0 -0.015" rpy="1.570796327 0 1.570796327"/>
   </joint>
   <link name="grasp_point">
     <inertial><origin xyz="0 0 0"/><mass value="0.001"/><inertia ixx="1e-07" ixy="0" ixz="0" iyy="1e-07" iyz="0" izz="1e-07"/></inertial>
