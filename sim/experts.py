@@ -22,6 +22,8 @@ HOVER_HEIGHT = 0.1
 """Pick/Move: height above the cube's centre from which the hand descends."""
 PRE_GRASP_DISTANCE = 0.1
 """Cabinet: distance in front of the handle from which the hand advances."""
+GRASP_OVERSHOOT = 0.008
+"""Cabinet: how far past the handle bar's centre (towards the cabinet) the hand aims before closing."""
 POSITION_TOLERANCE = 0.01
 """Metres within which a phase's waypoint counts as reached."""
 CLOSE_STEPS = 12
@@ -198,16 +200,19 @@ class CabinetController(Controller):
             if d < POSITION_TOLERANCE:
                 self.goto("advance")
         elif self.phase == "advance":
-            action, d = self.move(handle, self.ORIENTATION, hand_open=True)
+            # Aim a little past the bar's centre so that the finger pads cover all of it.
+            action, d = self.move(handle - [GRASP_OVERSHOOT, 0, 0], self.ORIENTATION, hand_open=True)
             if d < POSITION_TOLERANCE:
                 self.goto("close")
         elif self.phase == "close":
-            action, _ = self.move(handle, self.ORIENTATION, hand_open=False)
+            action, _ = self.move(handle - [GRASP_OVERSHOOT, 0, 0], self.ORIENTATION, hand_open=False)
             if self.phase_steps >= CLOSE_STEPS:
                 self.goto("pull")
         else:
             target = handle + [min(0.05, self.task.travel + 0.02 - self.task.opening()), 0, 0]
             action, _ = self.move(target, self.ORIENTATION, hand_open=False)
+            if np.all(self.env.robot.joint_state()[0][self.n_arm:] < 0.003):
+                self.goto("hover")  # the fingers closed on nothing: the handle slipped out
         return action
 
 
