@@ -15,7 +15,7 @@ from safetensors.torch import load_file
 
 from learner.vit import VIT_CONFIGS, ViTConfig, VisionTransformer
 
-DEFAULT_CONFIG = "vit_tiny_patch8_64"
+DEFAULT_CONFIG = "vit_tiny_patch16_64"
 """The CPU default (see learner/pretrained/manifest.json for the figures behind the choice)."""
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 RANDOM_SEED = 0
@@ -153,8 +153,10 @@ def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
         state = state.get("model", state)
     else:
         raise ValueError(f"{path}: expected a .safetensors, .pth or .pt checkpoint")
-    if any(k.startswith("encoder.") for k in state):  # a full learner.mae checkpoint: keep its encoder
-        state = {k[len("encoder."):]: v for k, v in state.items() if k.startswith("encoder.")}
+    for prefix in ("model.encoder.", "encoder."):  # a learner.pretrain checkpoint / MAE state: keep its encoder
+        if any(k.startswith(prefix) for k in state):
+            state = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+            break
     return {k: v for k, v in state.items() if not k.startswith(IGNORED_PREFIXES)}
 
 

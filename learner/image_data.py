@@ -3,8 +3,12 @@
 Sources: image folders (jpg/png/pgm/ppm, recursive), MCAP recordings (through a reader callable supplied by the
 recorder's side), and simulator wrist frames (sim.make_vec_env under random motions). build_image_bank turns
 sources into one (N, S, S, 3) uint8 array, the form pre-training samples from.
+
+Command: python -m learner.image_data sim OUT_DIR [--num-frames N --tasks A,B --image-size S --seed K] writes
+simulator frames as PNG files (deploy/gather_images.sh uses it).
 """
 import abc
+import argparse
 import warnings
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -89,38 +93,60 @@ class McapImages(ImageSource):
 
 
 class SimFrames(ImageSource):
-    """Wrist-camera frames from the simulator under random, temporally smooth joint motions.
+    """Wrist-camera frames from the simulator under random, temporally smooth joint motions, with randomised
+    colours (every body and link, on half of the episodes) and lighting (direction, colour, coefficients).
 
-    Every episode of sim re-draws its goal/object placement; frames are taken every `every` control steps so that
-    consecutive ones differ.
+    It drives sim's single-env TaskEnv directly, since colours and lights need its PyBullet client and camera.
     """
 
-    def __init__(self, task: str = "FrankaReach", num_frames: int = 1000, image_size: int = 64, num_envs: int = 8,
-                 every: int = 4, seed: int = 0):
+    def __init__(self, task: str = "FrankaReach", num_frames: int = 1000, image_size: int = 64, every: int = 4,
+                 episode_steps: int = 40, seed: int = 0):
         self.task, self.num_frames, self.image_size = task, num_frames, image_size
-        self.num_envs, self.every, self.seed = num_envs, every, seed
+        self.every, self.episode_steps, self.seed = every, episode_steps, seed
 
     def __iter__(self) -> Iterator[np.ndarray]:
-        from sim import EnvConfig, make_vec_env  # late: sim is only needed for this source
+        import pybullet as pb  # late: only this source needs the simulator
 
-        env = make_vec_env(EnvConfig(task=self.task, num_envs=self.num_envs, image_size=self.image_size, seed=self.seed))
+        from sim.config import EnvConfig, robot_spec
+        from sim.env import TaskEnv
+
+        cfg = EnvConfig(task=self.task, num_envs=1, image_size=self.image_size, seed=self.seed)
+        env = TaskEnv(cfg.task_kind, robot_spec(cfg.robot_name), self.image_size, self.seed)
         rng = np.random.default_rng(self.seed)
-        action = np.zeros((env.num_envs, env.action_dim), np.float32)
+        shapes = [(s[0], s[1], s[7]) for b in range(pb.getNumBodies(physicsClientId=env.client))
+                  for s in pb.getVisualShapeData(pb.getBodyUniqueId(b, physicsClientId=env.client),
+                                                 physicsClientId=env.client)]
         try:
-            env.reset()
-            produced, step = 0, 0
+            produced = 0
             while produced < self.num_frames:
-                # Smoothed noise: wanders over the workspace instead of jittering in place.
-                action = np.clip(0.8 * action + 0.5 * rng.standard_normal(action.shape), -1, 1).astype(np.float32)
-                obs, _, _, _ = env.step(action)
-                step += 1
-                if step % self.every:
-                    continue
-                for image in obs.image[: self.num_frames - produced]:
-                    yield image
-                    produced += 1
+                env.reset()
+                recolour = rng.uniform() < 0.5
+                for body, link, rgba in shapes:
+                    colour = [*rng.uniform(0, 1, 3), 1.0] if recolour else rgba
+                    pb.changeVisualShape(body, link, rgbaColor=colour, physicsClientId=env.client)
+                light = dict(lightDirection=[*rng.uniform(-1, 1, 2), rng.uniform(0.2, 1)],
+                             lightColor=list(rng.uniform(0.7, 1.0, 3)), lightAmbientCoeff=rng.uniform(0.3, 0.8),
+                             lightDiffuseCoeff=rng.uniform(0.3, 0.8), lightSpecularCoeff=rng.uniform(0.0, 0.5))
+                action = np.zeros(env.robot.spec.num_joints)
+                for step in range(1, self.episode_steps + 1):
+                    # Smoothed noise: wanders over the workspace instead of jittering in place.
+                    action = np.clip(0.9 * action + 0.15 * rng.standard_normal(action.shape), -1, 1)
+                    out = env.step(action)
+                    if out.terminated or produced >= self.num_frames:
+                        break
+                    if step % self.every == 0:
+                        yield self.render(pb, env, light)
+                        produced += 1
         finally:
             env.close()
+
+    def render(self, pb, env, light: dict) -> np.ndarray:
+        """The wrist camera's view under the given lighting, (S, S, 3) uint8."""
+        s = self.image_size
+        _, _, rgba, _, _ = pb.getCameraImage(s, s, env.camera.view_matrix(), env.camera.projection, shadow=0,
+                                             renderer=pb.ER_TINY_RENDERER, flags=pb.ER_NO_SEGMENTATION_MASK,
+                                             physicsClientId=env.client, **light)
+        return np.asarray(rgba, dtype=np.uint8).reshape(s, s, 4)[:, :, :3]
 
 
 def square_resize(image: np.ndarray, size: int) -> np.ndarray:
@@ -138,3 +164,32 @@ def build_image_bank(sources: Iterable[ImageSource], size: int = 96) -> np.ndarr
     if not images:
         raise ValueError("the image sources yielded no images")
     return np.stack(images)
+
+
+def write_images(source: ImageSource, folder: str | Path, prefix: str) -> int:
+    """Saves every image of source as folder/prefix_NNNNNN.png; -> how many."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    count = 0
+    for count, image in enumerate(source, start=1):
+        Image.fromarray(image).save(folder / f"{prefix}_{count - 1:06d}.png")
+    return count
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="write simulator wrist frames as PNG files")
+    parser.add_argument("what", choices=["sim"])
+    parser.add_argument("out", help="output folder")
+    parser.add_argument("--num-frames", type=int, default=2000, help="frames per task (default 2000)")
+    parser.add_argument("--tasks", default="FrankaReach,FrankaCabinet,FrankaPick,FrankaMove")
+    parser.add_argument("--image-size", type=int, default=96, help="rendered side in pixels (default 96)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    for i, task in enumerate(args.tasks.split(",")):
+        n = write_images(SimFrames(task, args.num_frames, args.image_size, seed=args.seed + 1000 * i),
+                         args.out, task)
+        print(f"[image_data] {task}: {n} frames -> {args.out}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

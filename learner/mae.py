@@ -15,7 +15,7 @@ from learner.vit import VIT_CONFIGS, Block, VisionTransformer, init_weights, sin
 class MAEConfig:
     """An MAE: its encoder (a named ViT configuration) and its decoder."""
 
-    encoder: str = "vit_tiny_patch8_64"
+    encoder: str = "vit_tiny_patch16_64"
     """Name of the encoder's configuration in learner.vit.VIT_CONFIGS."""
     decoder_embed_dim: int = 192
     """Decoder token width (MVP-style light decoder; MAE's original is 512)."""

@@ -64,6 +64,10 @@ class PretrainConfig:
     """Images kept out of training for the reconstruction figure and held-out loss."""
     checkpoint_every: int = 200
     """Steps between checkpoints, figures and the encoder export."""
+    time_budget_minutes: float = 0.0
+    """If > 0, the lr schedule runs on training time: warmup and cosine follow the larger of the fractions of
+    steps and of this budget spent, and training ends when either is spent (a shared CPU's speed varies by
+    several times; this keeps the schedule complete). 0 = schedule by steps only."""
     max_minutes: float = 0.0
     """Stop (with a checkpoint) after this much training time in this invocation; 0 = no limit."""
     threads: int = 0
@@ -277,7 +281,9 @@ def train(cfg: PretrainConfig, resume: bool = False, command: str = "") -> Path:
         "command": command, "torch": torch.__version__,
     }
 
-    def checkpoint(loss_recent: float) -> None:
+    def checkpoint(loss_recent: float | None) -> None:
+        nonlocal last_saved
+        last_saved = step
         holdout_loss, original, masked, recon = reconstruct(model, holdout_imgs, seed=cfg.seed)
         metrics.append({"step": step, "holdout_loss": holdout_loss})
         with open(out / "metrics.jsonl", "a") as f:
@@ -285,19 +291,27 @@ def train(cfg: PretrainConfig, resume: bool = False, command: str = "") -> Path:
         save_reconstructions(out / "recon_latest.png", original, masked, recon)
         save_loss_curve(out / "loss_curve.png", metrics)
         save_checkpoint(out, model, optimizer, {"step": step, "train_seconds": train_seconds,
-                                                "config": config_to_dict(cfg)})
+                                                "config": config_to_dict(cfg),
+                                                "vit_config": model.encoder.config.to_dict()})
         export_encoder(out, model, cfg.export_dtype, dict(
             manifest, steps=step, total_steps=total_steps, epochs=step / steps_per_epoch,
             final_train_loss=loss_recent, final_holdout_loss=holdout_loss,
-            training_time_s=round(train_seconds, 1), finished=step >= total_steps))
+            training_time_s=round(train_seconds, 1), finished=progress() >= 1.0))
         tqdm.write(f"[pretrain] step {step}/{total_steps} epoch {step / steps_per_epoch:.2f} "
-                   f"loss {loss_recent:.4f} held-out {holdout_loss:.4f} time {train_seconds / 60:.1f} min")
+                   f"loss {loss_recent} held-out {holdout_loss:.4f} time {train_seconds / 60:.1f} min")
 
+    def progress() -> float:
+        """Fraction of the schedule done: by steps, or by training time if that is further."""
+        by_time = train_seconds / (60 * cfg.time_budget_minutes) if cfg.time_budget_minutes else 0.0
+        return max(step / total_steps, by_time)
+
+    last_saved = step if resume else -1
     model.train()
-    bar = tqdm(total=total_steps, initial=step, unit="step", dynamic_ncols=True,
-               mininterval=1.0 if sys.stderr.isatty() else 30.0)
+    # The bar counts thousandths of the schedule, so that its ETA holds when the schedule runs on time.
+    bar = tqdm(total=1000, unit="‰", dynamic_ncols=True, mininterval=1.0 if sys.stderr.isatty() else 30.0)
     started, recent = time.perf_counter(), []
-    while step < total_steps:
+    bar.update(int(1000 * progress()))
+    while progress() < 1.0:
         if cfg.max_minutes and time.perf_counter() - started > 60 * cfg.max_minutes:
             tqdm.write(f"[pretrain] max_minutes {cfg.max_minutes} reached; resume with --resume")
             break
@@ -307,7 +321,7 @@ def train(cfg: PretrainConfig, resume: bool = False, command: str = "") -> Path:
         idx = perm[within * cfg.batch_size: (within + 1) * cfg.batch_size]
         gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         imgs = normalize(random_resized_crop(to_images(bank[idx]), size, cfg.crop_scale_min, gen))
-        lr = lr_at(cfg, step / steps_per_epoch)
+        lr = lr_at(cfg, cfg.epochs * progress())
         for group in optimizer.param_groups:
             group["lr"] = lr
         loss, _, _ = model(imgs, generator=gen)
@@ -325,13 +339,14 @@ def train(cfg: PretrainConfig, resume: bool = False, command: str = "") -> Path:
                         "img_per_s": round(len(idx) / dt, 1)})
         with open(out / "metrics.jsonl", "a") as f:
             f.write(json.dumps(metrics[-1]) + "\n")
-        bar.update(1)
-        bar.set_postfix(loss=f"{float(loss):.4f}", lr=f"{lr:.2e}", img_s=f"{len(idx) / dt:.0f}", refresh=False)
-        if step % cfg.checkpoint_every == 0 or step == total_steps:
+        bar.set_postfix(step=step, loss=f"{float(loss):.4f}", lr=f"{lr:.2e}", img_s=f"{len(idx) / dt:.0f}",
+                        refresh=False)
+        bar.update(min(int(1000 * progress()), 1000) - bar.n)
+        if step % cfg.checkpoint_every == 0 or progress() >= 1.0:
             checkpoint(float(np.mean(recent)))
     bar.close()
-    if step % cfg.checkpoint_every and step != total_steps:
-        checkpoint(float(np.mean(recent)) if recent else float("nan"))
+    if last_saved != step:
+        checkpoint(float(np.mean(recent)) if recent else None)
     return out
 
 
