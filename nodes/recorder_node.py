@@ -14,23 +14,25 @@ the message info rclpy passes to a two-argument callback.
 SIGINT/SIGTERM close the bag (summary, metadata.yaml); after SIGKILL run `precontrol-bag recover`.
 """
 import collections
+import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
-import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from bag import qos
 from bag.schemas import message_class
 from bag.writer import BagWriter, Topic, WriterConfig
-from nodes.base import PrecontrolNode
+from nodes.base import PrecontrolNode, run_node
 
 
 @dataclass
 class RecorderConfig:
     output_dir: str = "bag"
-    """The bag directory to create (must not exist or be empty); files are <dir name>_<i>.mcap."""
+    """The bag directory to create; files are <dir name>_<i>.mcap. If it exists and is not empty (a restarted
+    recorder), the bag goes to <output_dir>_<k> with the first free k, so earlier recordings stay intact."""
     topics: list[str] = field(default_factory=list)
     """Topics to subscribe up front, each '/name' or '/name:pkg/msg/Type' (quote the list on the command line)."""
     all_topics: bool = True
@@ -51,6 +53,15 @@ class RecorderConfig:
     """See WriterConfig.max_file_duration_s."""
     progress_period_s: float = 5.0
     """How often a progress line (messages, MB) is logged; 0: never."""
+
+
+def free_bag_dir(path: Path) -> Path:
+    """path itself if it is absent or empty, else path_1, path_2, ... whichever is first free."""
+    candidate, k = path, 0
+    while candidate.exists() and any(candidate.iterdir()):
+        k += 1
+        candidate = path.with_name(f"{path.name}_{k}")
+    return candidate
 
 
 def is_hidden(topic: str) -> bool:
@@ -90,7 +101,7 @@ class RecorderNode(PrecontrolNode):
     def __init__(self):
         super().__init__("recorder", RecorderConfig)
         c = self.config
-        self.writer = BagWriter(c.output_dir, WriterConfig(
+        self.writer = BagWriter(free_bag_dir(Path(c.output_dir)), WriterConfig(
             chunk_size=c.chunk_size, max_chunk_age_s=c.max_chunk_age_s, max_file_bytes=c.max_file_bytes,
             max_file_duration_s=c.max_file_duration_s))
         self.recordings: dict[str, TopicRecording] = {}
@@ -187,24 +198,11 @@ class RecorderNode(PrecontrolNode):
         super().destroy_node()
 
 
-def main(args=None):
-    # Not nodes.base.run_node: its EventsExecutor fails on two-argument (message info) callbacks in this rclpy,
-    # and the message info is where the send time and the de-duplication key come from.
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = RecorderNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        while rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+def main(args=None) -> int:
+    # SingleThreadedExecutor: EventsExecutor cannot call two-argument (message info) callbacks, and the
+    # message info is where the send time and the de-duplication key come from.
+    return run_node(RecorderNode, args, executor_type=SingleThreadedExecutor)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -222,3 +222,22 @@ def test_split_by_size(tmp_path):
     msgs = rosbags_messages(bag_dir)
     assert all(len(msgs[t]) == N for t in ("/camera/image", "/joint_states", "/commands", "/actions"))
     check_stream_values(msgs, N)
+
+
+def test_listed_topics_only_and_a_restart_records_beside_the_first_bag(tmp_path):
+    bag_dir = tmp_path / "bag"
+    # /commands without a type: subscribed once discovery finds its publisher.
+    first = start_recorder(bag_dir, tmp_path, topics=["/joint_states:sensor_msgs/msg/JointState", "/commands"],
+                           all_topics="false")
+    second = start_recorder(bag_dir, tmp_path, topics=["/commands:std_msgs/msg/Float64MultiArray"],
+                            all_topics="false")
+    pub = publish(tmp_path, count=20)
+    out, _ = pub.communicate(timeout=60)
+    assert pub.returncode == 0, out
+    time.sleep(0.5)
+    assert stop(first) == 0 and stop(second) == 0
+    assert set(rosbags_messages(bag_dir)) == {"/joint_states", "/commands"}
+    assert len(rosbags_messages(bag_dir)["/joint_states"]) == 20
+    # The second recorder found bag/ taken and wrote bag_1/ instead.
+    second_bag = rosbags_messages(tmp_path / "bag_1")
+    assert set(second_bag) == {"/commands"} and len(second_bag["/commands"]) == 20
