@@ -62,6 +62,8 @@ class RunConfig:
     """extra ROS parameters by role ("sim", "encoder", "actor", "recorder"), over those the run sets"""
     finish_with: list[str] = field(default_factory=lambda: ["learner"])
     """processes (names or roles) whose clean exit (0) ends the run; [] = when every process has exited"""
+    echo: list[str] = field(default_factory=lambda: ["learner"])
+    """processes (names or roles) whose output the supervisor also prints (progress lines, final evaluation)"""
     graph: bool = True
     """start the actor-learner graph (sim, encoder, actor, learner, recorder); false: only `processes`"""
     processes: dict[str, list[str]] = field(default_factory=dict)

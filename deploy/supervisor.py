@@ -24,7 +24,8 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
-from deploy.config import REPO, RestartPolicy, RunConfig, load_run_config, role_of, run_processes
+from deploy.config import (REPO, RestartPolicy, RunConfig, load_run_config, role_of, run_config_from_dict,
+                           run_processes)
 from msgs_py.weights_key import KEY_FILE_ENV, new_weights_key, write_key_file
 
 POLL_S = 0.05
@@ -84,11 +85,13 @@ def run_environment(config: RunConfig, run_dir: Path, domain_id: int) -> dict[st
 
 class Supervisor:
     def __init__(self, processes: dict[str, list[str]], run_dir: Path, env: dict[str, str],
-                 restart: RestartPolicy, stop_timeout_s: float, finish_with: list[str] = ()):
+                 restart: RestartPolicy, stop_timeout_s: float, finish_with: list[str] = (), echo: list[str] = ()):
         self.processes = [Process(name, [arg.replace("{run_dir}", str(run_dir)) for arg in argv])
                           for name, argv in processes.items()]
         self.run_dir, self.env, self.restart, self.stop_timeout_s = run_dir, env, restart, stop_timeout_s
         self.finish_with = set(finish_with)
+        self.echo = {p.name: 0 for p in self.processes if p.name in echo or role_of(p.name) in echo}
+        """process name -> how far its log has been echoed to this terminal"""
         self.stop_requested = False
 
     def event(self, event: str, process: Process | None = None, **details) -> None:
@@ -154,9 +157,26 @@ class Supervisor:
                    for p in self.processes):
                 self.event("finished", reason="a finish_with process is done")
                 break
+            self.echo_logs()
             time.sleep(POLL_S)
         self.stop_all("signal" if self.stop_requested else "end")
+        self.echo_logs()
         return 0 if healthy else 1
+
+    def echo_logs(self) -> None:
+        """Print what the echoed processes wrote to their logs since the last call (their progress lines)."""
+        for name, offset in self.echo.items():
+            path = self.run_dir / "logs" / f"{name}.log"
+            if not path.exists():
+                continue
+            with open(path, "rb") as log:
+                log.seek(offset)
+                text = log.read()
+            end = text.rfind(b"\n") + 1  # whole lines only
+            if end:
+                sys.stdout.write(text[:end].decode(errors="replace"))
+                sys.stdout.flush()
+                self.echo[name] = offset + end
 
     def request_stop(self, signum, frame) -> None:
         self.stop_requested = True
@@ -191,15 +211,29 @@ def select(processes: dict[str, list[str]], only: list[str]) -> dict[str, list[s
     return chosen
 
 
+def parse_override(text: str) -> tuple[str, object]:
+    name, sep, value = text.partition("=")
+    if not sep:
+        raise SystemExit(f"--set needs FIELD=VALUE, got {text!r}")
+    try:
+        return name, json.loads(value)
+    except json.JSONDecodeError:
+        return name, value
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Run precontrol's processes under supervision.")
     parser.add_argument("--config", type=Path, required=True, help="run configuration (.json or .toml)")
     parser.add_argument("--only", nargs="+", default=[], metavar="ROLE",
                         help="start only these roles or process names (one machine of a multi-machine run)")
     parser.add_argument("--run-dir", type=Path, help="run directory (default: <runs_dir>/<name>)")
+    parser.add_argument("--set", nargs="+", action="extend", default=[], metavar="FIELD=VALUE",
+                        help="override top-level config fields; VALUE is JSON, else a string (encoder=random)")
     parser.add_argument("--dry-run", action="store_true", help="print the processes and the environment, start none")
     args = parser.parse_args(argv)
     config = load_run_config(args.config)
+    if args.set:
+        config = run_config_from_dict({**dataclasses.asdict(config), **dict(parse_override(o) for o in args.set)})
     processes = select(run_processes(config), args.only)
     domain_id = config.domain_id if config.domain_id >= 0 else random.randint(1, 101)
     if args.dry_run:
@@ -208,7 +242,8 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = make_run_dir(dataclasses.replace(config, domain_id=domain_id), args.run_dir)
     env = run_environment(config, run_dir, domain_id)
     print(f"[supervisor] run directory {run_dir}, ROS_DOMAIN_ID={domain_id}", flush=True)
-    return Supervisor(processes, run_dir, env, config.restart, config.stop_timeout_s, config.finish_with).run()
+    return Supervisor(processes, run_dir, env, config.restart, config.stop_timeout_s, config.finish_with,
+                      config.echo).run()
 
 
 if __name__ == "__main__":
