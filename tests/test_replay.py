@@ -88,11 +88,37 @@ def our_bag(tmp_path_factory) -> Path:
     return path
 
 
+# Calls a std_srvs/Trigger service and prints its answer.
+TRIGGER = r"""
+import sys
+import rclpy
+from std_srvs.srv import Trigger
+rclpy.init()
+node = rclpy.create_node("trigger_client")
+client = node.create_client(Trigger, sys.argv[1])
+assert client.wait_for_service(timeout_sec=20)
+future = client.call_async(Trigger.Request())
+rclpy.spin_until_future_complete(node, future, timeout_sec=20)
+print(future.result().message)
+"""
+
+
+def sigusr1(tmp_path: Path, player: subprocess.Popen):
+    player.send_signal(signal.SIGUSR1)
+
+
+def resume_service(tmp_path: Path, player: subprocess.Popen):
+    out = subprocess.run([sys.executable, "-c", TRIGGER, "/player/resume"], cwd=ROOT, env=ros_env(tmp_path),
+                         capture_output=True, text=True, timeout=60)
+    assert out.stdout.strip() == "playing", out.stderr
+
+
 def play_and_listen(tmp_path: Path, bag: Path, listen: list[str], play_args: list[str], played=None,
-                    paused_for: float = 0.3) -> list:
+                    paused_for: float = 0.3, resume=sigusr1, stop_after: float | None = None) -> list:
     """Play paused until the listener has discovered the player on every topic in `played` (default: all it
     listens to), then resume with SIGUSR1 after `paused_for` s; returns the listener's lines, with a
-    ["resumed", time, None] line added. Discovery on a loaded machine can take seconds, so no fixed delay."""
+    ["resumed", time, None] line added (the resume call's start). Discovery on a loaded machine can take
+    seconds, so no fixed delay. `stop_after`: SIGINT the player that long after resuming (for --loop)."""
     env = ros_env(tmp_path)
     listener = subprocess.Popen([sys.executable, "-c", LISTENER, *listen], cwd=ROOT, env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -108,7 +134,10 @@ def play_and_listen(tmp_path: Path, bag: Path, listen: list[str], play_args: lis
             waiting.discard(line[2])
     time.sleep(paused_for)
     lines.append(["resumed", time.monotonic(), None])
-    player.send_signal(signal.SIGUSR1)
+    resume(tmp_path, player)
+    if stop_after is not None:
+        time.sleep(stop_after)
+        player.send_signal(signal.SIGINT)
     _, err = player.communicate(timeout=60)
     assert player.returncode == 0, err
     time.sleep(0.3)
@@ -168,6 +197,16 @@ def test_start_paused_then_sigusr1_resumes(tmp_path, our_bag):
     assert got and got[0][0] >= heard(lines, "resumed")[0][0]
     # --duration 0.5: bag time [T0, T0 + 0.5 s) holds the first 10 messages.
     assert [v for _, v in got] == [[float(i)] for i in range(10)]
+
+
+def test_resume_service_and_loop(tmp_path, our_bag):
+    lines = play_and_listen(tmp_path, our_bag, ["/joint_states"],
+                            ["--topics", "/joint_states", "--duration", "0.2", "--loop"],
+                            resume=resume_service, stop_after=1.5)
+    values = [v[0] for _, v in heard(lines, "/joint_states")]
+    # Each pass plays bag time [T0, T0 + 0.2 s): messages 0-3, over and over.
+    assert len(values) >= 8 and set(values) == {0.0, 1.0, 2.0, 3.0}
+    assert values[:8] == [0.0, 1.0, 2.0, 3.0] * 2
 
 
 def test_start_offset(tmp_path, our_bag):
