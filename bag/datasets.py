@@ -9,6 +9,7 @@
   Float64MultiArray) pairs with the first action received after the image and before the next one.
 """
 import functools
+import logging
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,21 +21,30 @@ from PIL import Image as PILImage
 from bag.reader import BagReader, RecordedMessage
 from learner.image_data import image_message_to_array
 
+log = logging.getLogger(__name__)
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "precontrol_interfaces/msg/ImageBatch")
 
 
 class Decoder:
-    """CDR bytes -> message objects with attribute access, from the schema texts of one bag."""
+    """CDR bytes -> message objects with attribute access, from the schema texts of one bag. A message that
+    does not decode is logged, counted in `malformed` and given as None."""
 
     def __init__(self, reader: BagReader):
         self._texts = reader.schema_texts()
+        self.malformed = 0
 
     @functools.cache
     def _decode_fn(self, type_name: str) -> Callable[[bytes], object]:
         return generate_dynamic(type_name, self._texts[type_name])[type_name]
 
     def __call__(self, m: RecordedMessage):
-        return self._decode_fn(m.type)(m.data)
+        try:
+            return self._decode_fn(m.type)(m.data)
+        except Exception as e:  # recorded bytes are untrusted input: any decoding failure means malformed
+            self.malformed += 1
+            log.warning("skipping a malformed %s message on %s at %d (%d so far): %s: %s", m.type, m.topic,
+                        m.log_time, self.malformed, type(e).__name__, e)
+            return None
 
 
 def image_messages(path: str | Path, topic: str | None = None) -> Iterator:
@@ -49,7 +59,8 @@ def image_messages(path: str | Path, topic: str | None = None) -> Iterator:
     decode = Decoder(reader)
     for m in reader.messages(topics):
         msg = decode(m)
-        yield from (msg.images if m.type == IMAGE_TYPES[1] else [msg])
+        if msg is not None:
+            yield from (msg.images if m.type == IMAGE_TYPES[1] else [msg])
 
 
 def image_reader(topic: str) -> Callable[[Path], Iterator]:
@@ -133,6 +144,8 @@ def demonstration(path: str | Path, image_topic: str, joint_topic: str, action_t
     image_times = []
     for m in reader.messages([image_topic, joint_topic, action_topic]):
         msg = decode(m)
+        if msg is None:
+            continue
         if m.topic == image_topic:
             images[_key(msg)] = _image(msg, env)
             image_times.append((m.log_time, _key(msg)))

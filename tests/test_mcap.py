@@ -155,6 +155,19 @@ def test_image_frames_and_learner_mcap_source(tmp_path):
         next(image_messages(bag_dir, "/joint_states"))
 
 
+def test_malformed_messages_are_skipped_and_logged(tmp_path, caplog):
+    path = tmp_path / "run"
+    with BagWriter(path) as w:
+        w.add_topic(Topic("/camera/image", "sensor_msgs/msg/Image"))
+        w.write("/camera/image", cdr(image(0)), T0)
+        w.write("/camera/image", b"\x00\x01\x00\x00\xff\xff\xff\x7f garbage", T0 + 1)
+        w.write("/camera/image", cdr(image(2))[:40], T0 + 2)
+        w.write("/camera/image", cdr(image(3)), T0 + 3)
+    frames = np.concatenate(list(image_frames(path, "/camera/image")))
+    assert len(frames) == 2 and np.array_equal(frames[1], expected_pixels(3))
+    assert sum("malformed" in r.message for r in caplog.records) == 2
+
+
 def test_export_frames_writes_pngs(tmp_path):
     bag_dir = write_robot_bag(tmp_path / "run", n=10)
     out = tmp_path / "frames"
