@@ -1,0 +1,127 @@
+"""FrozenEncoder and load_encoder: preprocessing, freezing, precision, and loading MVP-layout checkpoints."""
+import json
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from learner.encoder import FrozenEncoder, load_encoder, preprocess
+from learner.image_data import SimFrames
+from learner.vit import VIT_CONFIGS, ViTConfig, VisionTransformer
+
+
+@pytest.fixture(scope="module")
+def frames():
+    """Real simulator wrist frames, (8, 64, 64, 3) uint8."""
+    return np.stack(list(SimFrames("FrankaReach", num_frames=8, image_size=64, every=5, seed=3)))
+
+
+def cosine(a, b):
+    return (a * b).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+
+
+def test_encode_shapes_frozen_and_deterministic(frames):
+    enc = load_encoder("random", precision="fp32")
+    emb = enc.encode(frames)
+    assert emb.shape == (8, enc.embed_dim) and emb.dtype == np.float32
+    assert not any(p.requires_grad for p in enc.vit.parameters()) and not enc.vit.training
+    np.testing.assert_array_equal(emb, load_encoder("random", precision="fp32").encode(frames))
+    assert cosine(emb[:1], emb[1:]).min() < 0.9999  # different frames, different embeddings
+    assert enc.encode(frames[:0]).shape == (0, enc.embed_dim)
+
+
+def test_random_encoder_leaves_global_rng_alone():
+    torch.manual_seed(5)
+    expected = torch.rand(3)
+    torch.manual_seed(5)
+    load_encoder("random")
+    assert torch.equal(torch.rand(3), expected)
+
+
+def test_preprocess_centre_crops_and_resizes(frames):
+    wide = np.zeros((8, 64, 100, 3), np.uint8)
+    wide[:, :, 18:82] = frames
+    np.testing.assert_allclose(preprocess(wide, 64), preprocess(frames, 64))
+    big = np.repeat(np.repeat(frames, 2, axis=1), 2, axis=2)  # 128x128, each pixel doubled
+    assert (preprocess(big, 64) - preprocess(frames, 64)).abs().mean() < 0.1  # resized, not cropped
+    with pytest.raises(ValueError, match="uint8"):
+        preprocess(frames.astype(np.float32), 64)
+    with pytest.raises(ValueError, match=r"\(N, H, W, 3\)"):
+        preprocess(frames[0], 64)
+
+
+def test_bf16_is_faithful_to_fp32(frames):
+    fp32 = load_encoder("random", precision="fp32").encode(frames)
+    bf16_enc = load_encoder("random", precision="bf16")
+    assert bf16_enc.dtype == torch.bfloat16
+    bf16 = bf16_enc.encode(frames)
+    assert cosine(fp32, bf16).min() > 0.999
+    assert np.linalg.norm(fp32 - bf16) < 0.05 * np.linalg.norm(fp32)
+
+
+def test_final_norm_state_is_an_fp32_copy():
+    enc = load_encoder("random", precision="bf16")
+    state = enc.final_norm_state()
+    assert set(state) == {"weight", "bias"} and state["weight"].dtype == torch.float32
+    state["weight"].add_(1.0)  # the caller's copy is its own
+    assert torch.equal(enc.final_norm_state()["weight"], torch.ones(enc.embed_dim))
+
+
+def mvp_checkpoint(tmp_path, config_name="vit_small_patch16_64"):
+    """A file in MVP's layout: torch.save({'model': timm-layout state}) with a classifier head MVP files may carry."""
+    torch.manual_seed(2)
+    vit = VisionTransformer(VIT_CONFIGS[config_name]).eval()
+    state = dict(vit.state_dict(), **{"head.weight": torch.zeros(10, vit.embed_dim), "head.bias": torch.zeros(10)})
+    path = tmp_path / "vits-mae-test.pth"
+    torch.save({"model": state, "epoch": 7}, path)
+    return vit, path
+
+
+def test_loads_mvp_layout_pth(tmp_path, frames):
+    vit, path = mvp_checkpoint(tmp_path)
+    with pytest.warns(UserWarning, match="12 heads"):  # no side-car: heads come from the named configuration
+        enc = load_encoder(path, precision="fp32")
+    assert enc.config == VIT_CONFIGS["vit_small_patch16_64"]
+    with torch.no_grad():
+        expected = vit(preprocess(frames, 64)).numpy()
+    np.testing.assert_allclose(enc.encode(frames), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_wrong_head_count_is_warned_or_refused(tmp_path, frames):
+    vit, path = mvp_checkpoint(tmp_path)
+    six_heads = ViTConfig(image_size=64, patch_size=16, embed_dim=384, depth=12, num_heads=6)
+    with pytest.warns(UserWarning, match="12 heads, but it is being loaded with 6"):
+        wrong = load_encoder(path, config=six_heads, precision="fp32")
+    right = load_encoder(path, config="vit_small_patch16_64", precision="fp32")
+    assert cosine(wrong.encode(frames), right.encode(frames)).min() < 0.999  # why it matters: silently different
+    # a side-car JSON that states the head count settles it: asking for another is refused
+    path.with_suffix(".json").write_text(json.dumps({"vit_config": VIT_CONFIGS["vit_small_patch16_64"].to_dict()}))
+    with pytest.raises(ValueError, match="wrong head count"):
+        load_encoder(path, config=six_heads)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert load_encoder(path).config.num_heads == 12
+
+
+def test_shape_mismatch_is_explained(tmp_path):
+    vit = VisionTransformer(VIT_CONFIGS["vit_tiny_patch8_64"])
+    path = tmp_path / "tiny.safetensors"
+    save_file(vit.state_dict(), str(path))
+    with pytest.raises(ValueError, match=r"pos_embed: checkpoint \(1, 65, 192\) vs model \(1, 17, 192\)"):
+        load_encoder(path, config="vit_tiny_patch16_64")
+    with pytest.raises(FileNotFoundError, match="no encoder checkpoint"):
+        load_encoder(tmp_path / "missing.safetensors")
+    bad = tmp_path / "not_a_vit.safetensors"
+    save_file({"weight": torch.zeros(3)}, str(bad))
+    with pytest.raises(ValueError, match="not a timm-layout ViT"):
+        load_encoder(bad)
+
+
+def test_precision_and_device_choice():
+    enc = FrozenEncoder(VisionTransformer(VIT_CONFIGS["vit_tiny_patch16_64"]))
+    assert enc.device.type == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert enc.dtype in (torch.bfloat16, torch.float32)
+    with pytest.raises(ValueError, match="precision"):
+        FrozenEncoder(VisionTransformer(VIT_CONFIGS["vit_tiny_patch16_64"]), precision="fp16")
