@@ -49,3 +49,38 @@ def evaluate(env, policy: Callable[[object], np.ndarray], num_episodes: int) -> 
             finished[i] += 1
     return EvalResult(num_episodes=len(successes), success_rate=float(np.mean(successes)),
                       mean_return=float(np.mean(returns)), mean_length=float(np.mean(lengths)), env_steps=env_steps)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """`python -m learner.evaluate CHECKPOINT`: deterministic evaluation of a saved policy on its task."""
+    import argparse
+    import json
+
+    from learner.checkpoint import checkpoint_paths, load_policy
+    from learner.train import EVAL_SEED_OFFSET, PolicyObservation, deterministic_policy, make_sim_env
+
+    parser = argparse.ArgumentParser(prog="python -m learner.evaluate", description=main.__doc__)
+    parser.add_argument("checkpoint", help="checkpoint stem or file (run/checkpoints/iter_NNNNNN)")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes to evaluate")
+    parser.add_argument("--num-envs", type=int, default=25, help="evaluation environments")
+    parser.add_argument("--num-workers", type=int, default=2, help="sim worker processes")
+    args = parser.parse_args(argv)
+    policy = load_policy(args.checkpoint)
+    train_config = json.loads(checkpoint_paths(args.checkpoint)[1].read_text())["trainer"]["train_config"]
+    encoder, image_size = None, 0
+    if policy.spec.obs_kind == "pixels":
+        from learner.encoder import load_encoder
+        encoder = load_encoder(train_config["encoder"])
+        image_size = encoder.image_size
+    env = make_sim_env(train_config["task"], args.num_envs, image_size, train_config["seed"] + EVAL_SEED_OFFSET,
+                       args.num_workers)
+    try:
+        result = evaluate(env, deterministic_policy(policy, PolicyObservation(policy.spec.obs_kind, encoder)),
+                          args.episodes)
+    finally:
+        env.close()
+    print(json.dumps({"checkpoint": args.checkpoint, "task": train_config["task"], **result.__dict__}))
+
+
+if __name__ == "__main__":
+    main()
