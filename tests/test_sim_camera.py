@@ -10,7 +10,7 @@ def colour_masks(image):
     x = image.astype(int)
     dark = x.max(-1) < 90                                   # the fingers
     blue = (x[..., 2] > 150) & (x[..., 0] < 80)             # the cube
-    green = (x[..., 1] > 130) & (x[..., 0] < 150) & (x[..., 2] < 100)  # the goal marker
+    green = (x[..., 1] > x[..., 0] + 20) & (x[..., 1] > x[..., 2] + 40)  # the goal marker (shaded)
     brown = (x[..., 0] > x[..., 1] + 15) & (x[..., 1] > x[..., 2] + 15)  # the table
     return dark, blue, green, brown
 
