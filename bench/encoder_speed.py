@@ -1,0 +1,83 @@
+"""Frozen-encoder forward speed: images/s at batch 1, 16, 64 for the CPU default and MVP's ViT-S/16@224, fp32 and
+bf16, with achieved GFLOP/s as a fraction of the matmul peak measured in the same run.
+
+    python bench/encoder_speed.py [--configs a,b] [--batches 1,16,64] [--seconds 2] [--threads 2]
+Prints one JSON line. Figures are medians of repeated timed windows; the machine may be shared, so compare
+ratios from one run, not absolute numbers across runs.
+"""
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from learner.encoder import DEFAULT_CONFIG, FrozenEncoder
+from learner.vit import VIT_CONFIGS, ViTConfig, VisionTransformer
+
+
+def forward_flops(c: ViTConfig) -> float:
+    """FLOPs (2 x multiply-adds) of one image's forward pass: patch projection, qkv/proj/MLP, attention."""
+    t, d = c.num_patches + 1, c.embed_dim
+    per_block = t * (3 * d * d + d * d + 2 * c.mlp_ratio * d * d) + 2 * t * t * d
+    return 2.0 * (c.depth * per_block + c.num_patches * 3 * c.patch_size**2 * d)
+
+
+def timed(fn, seconds: float, repeats: int = 5) -> float:
+    """Median seconds per call over `repeats` windows of about seconds / repeats each, after a warm-up."""
+    fn()
+    fn()
+    results = []
+    for _ in range(repeats):
+        n, start = 0, time.perf_counter()
+        while n == 0 or time.perf_counter() - start < seconds / repeats:
+            fn()
+            n += 1
+        results.append((time.perf_counter() - start) / n)
+    return statistics.median(results)
+
+
+def matmul_peak(dtype: torch.dtype, seconds: float, n: int = 2048) -> float:
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    return 2 * n**3 / timed(lambda: a @ b, seconds) / 1e9
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--configs", default=f"{DEFAULT_CONFIG},vit_small_patch16_224")
+    parser.add_argument("--batches", default="1,16,64")
+    parser.add_argument("--seconds", type=float, default=2.0, help="timing per measurement")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    # Peaks before and after the encoders; the larger is the reference (a busy neighbour only lowers them).
+    peaks = {p: matmul_peak(dt, args.seconds) for p, dt in (("fp32", torch.float32), ("bf16", torch.bfloat16))}
+    rng = np.random.default_rng(0)
+    results = []
+    for name in args.configs.split(","):
+        config = VIT_CONFIGS[name]
+        images = rng.integers(0, 256, (max(map(int, args.batches.split(","))), config.image_size,
+                                       config.image_size, 3), dtype=np.uint8)
+        for precision in ("fp32", "bf16"):
+            torch.manual_seed(0)
+            enc = FrozenEncoder(VisionTransformer(config), precision=precision, device="cpu")
+            for batch in map(int, args.batches.split(",")):
+                s = timed(lambda: enc.encode(images[:batch]), args.seconds)
+                gflops = forward_flops(config) * batch / s / 1e9
+                results.append({"config": name, "precision": precision, "batch": batch,
+                                "images_per_s": round(batch / s, 1), "gflop_per_s": round(gflops, 1),
+                                "fraction_of_peak": gflops})
+    for p, dt in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+        peaks[p] = max(peaks[p], matmul_peak(dt, args.seconds))
+    for r in results:
+        r["fraction_of_peak"] = round(r["fraction_of_peak"] / peaks[r["precision"]], 3)
+    print(json.dumps({"bench": "encoder_speed", "threads": args.threads,
+                      "matmul_peak_gflop_per_s": {k: round(v, 1) for k, v in peaks.items()},
+                      "gflop_per_image": {n: round(forward_flops(VIT_CONFIGS[n]) / 1e9, 3)
+                                          for n in args.configs.split(",")},
+                      "results": results}))
+
+
+if __name__ == "__main__":
+    main()
