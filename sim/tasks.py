@@ -53,6 +53,12 @@ class Task:
         self.client = client
         self.robot = robot
         self.hand_in_state = len(robot.fingertip_link_ids) > 2
+        if robot.spec.name not in rewards.PROFILES:
+            raise ValueError(f"no reward profile for robot {robot.spec.name!r}; known: {sorted(rewards.PROFILES)}")
+        self.profile = rewards.PROFILES[robot.spec.name]
+        if len(self.profile.object_scales) != len(robot.fingertip_link_ids):
+            raise ValueError(f"robot {robot.spec.name}: {len(robot.fingertip_link_ids)} fingertip links, but its "
+                             f"reward profile has {len(self.profile.object_scales)} finger terms")
 
     @classmethod
     def state_dim(cls, num_fingertips: int) -> int:
@@ -86,13 +92,14 @@ class Reach(Task):
     max_episode_length = 200
     task_state_dim_fixed = 9
     task_state_dim_per_tip = 0
-    goal_centre = (0.55, 0.0, 0.7)
+    goal_centres = {"Franka": (0.55, 0.0, 0.7), "Kuka": (0.45, 0.0, 0.65)}
     goal_delta = (0.2, 0.3, 0.2)
 
     def __init__(self, client, robot):
         super().__init__(client, robot)
         scene.add_table(client)
         self.goal_marker = scene.add_marker(client, 0.04, GOAL_COLOR)
+        self.goal_centre = self.goal_centres[robot.spec.name]
         self.goal = np.array(self.goal_centre)
         self.hand_in_state = False  # Reach's state is (hand, goal, goal - hand) for every robot
 
@@ -147,9 +154,8 @@ class Cabinet(Task):
     def evaluate(self, action):
         tips, handle, opening = self.fingertips(), self.handle(), self.opening()
         state = self._with_hand(tips + [handle] + [handle - t for t in tips] + [np.array([self.travel - opening])])
-        left, right = tips[0], tips[-1]
-        return TaskStep(state, rewards.cabinet_reward(left, right, handle, opening, action, self.travel),
-                        rewards.cabinet_success(left, right, handle, opening, self.travel), False)
+        return TaskStep(state, rewards.cabinet_reward(tips, handle, opening, action, self.profile, self.travel),
+                        rewards.cabinet_success(tips, handle, opening, self.profile, self.travel), False)
 
 
 class Pick(Task):
@@ -193,13 +199,13 @@ class Pick(Task):
     def evaluate(self, action):
         tips, obj = self.fingertips(), self.object_position()
         to_goal = float(np.linalg.norm(self.to_goal(obj)))
-        reward = rewards.lift_reward(tips[0], tips[-1], obj, self.object_z_init, to_goal, action)
+        reward = rewards.lift_reward(tips, obj, self.object_z_init, to_goal, action, self.profile)
         return TaskStep(self.task_state(tips, obj), reward, self.success(to_goal),
-                        rewards.object_dropped(obj[2], self.object_z_init))
+                        rewards.object_dropped(obj[2], self.object_z_init, self.profile))
 
 
 class Move(Pick):
-    """Carry the cube to a random goal in the air; success: cube within 0.04 m (Kuka 0.0675) of it."""
+    """Carry the cube to a random goal in the air; success: cube within 0.04 m (Kuka 0.0675 m) of it."""
     name = "Move"
     task_state_dim_fixed = 9
     goal_centre = (0.5, 0.0, 0.7)
@@ -209,7 +215,6 @@ class Move(Pick):
         super().__init__(client, robot)
         self.goal_marker = scene.add_marker(client, 0.03, GOAL_COLOR)
         self.goal = np.array(self.goal_centre)
-        self.success_threshold = 0.04 if len(robot.fingertip_link_ids) <= 2 else 0.0675
 
     def reset(self, rng):
         super().reset(rng)
@@ -223,7 +228,7 @@ class Move(Pick):
         return self._with_hand(tips + [obj, self.goal] + [obj - t for t in tips] + [self.to_goal(obj)])
 
     def success(self, to_goal):
-        return rewards.move_success(to_goal, self.success_threshold)
+        return rewards.move_success(to_goal, self.profile)
 
 
 TASK_TYPES = {t.name: t for t in (Reach, Cabinet, Pick, Move)}
