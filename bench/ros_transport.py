@@ -1,6 +1,8 @@
 """ROS transport figures with precontrol's conversions, between two processes on this machine:
 - sensor_msgs/Image rgb8 round trip (numpy_to_image -> DDS -> image_to_numpy -> small reply), 64/128/224 px;
-- 1 MB policy weights broadcast: pack_weights (safetensors + HMAC) -> WEIGHTS_QOS topic -> verify_weights.
+- 1 MB policy weights broadcast: pack_weights (safetensors + HMAC) -> WEIGHTS_QOS topic -> verify_weights;
+- conversion cost of graph-sized messages: an ImageBatch of 8 x 224x224 and a RolloutChunk of 32 steps x 8
+  envs of embedding (384) + proprio (9), each to the message and back (including CDR serialisation).
 Prints one JSON line.  Usage: deploy/env.sh sourced, then `python bench/ros_transport.py [--count N]`.
 """
 import argparse
@@ -20,50 +22,72 @@ import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
 import torch  # noqa: E402
 from rclpy.experimental import EventsExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
 from sensor_msgs.msg import Image  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 
+from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
+
 from msgs_py.image import image_to_numpy, numpy_to_image  # noqa: E402
+from msgs_py.rollout import Rollout, read_rollout, rollout_msg  # noqa: E402
+from msgs_py.steps import image_batch_msg, read_image_batch  # noqa: E402
 from msgs_py.weights import pack_weights, verify_weights  # noqa: E402
 from msgs_py.weights_key import KEY_ENV, load_weights_key, new_weights_key  # noqa: E402
+from nodes.base import run_node  # noqa: E402
 from nodes.graph import STEP_QOS, WEIGHTS_QOS  # noqa: E402
 from precontrol_interfaces.msg import PolicyWeights  # noqa: E402
 
 SIZES = (64, 128, 224)
 
 
-def echo() -> None:
+class EchoNode(Node):
     """The far side: answers each image and each verified weights message on /bench/ack."""
-    rclpy.init()
-    node = rclpy.create_node("bench_echo")
-    key = load_weights_key()
-    ack = node.create_publisher(Float64MultiArray, "/bench/ack", STEP_QOS)
 
-    def on_image(msg):
+    def __init__(self):
+        super().__init__("bench_echo")
+        self.key = load_weights_key()
+        self.ack = self.create_publisher(Float64MultiArray, "/bench/ack", STEP_QOS)
+        self.create_subscription(Image, "/bench/image", self.on_image, STEP_QOS)
+        self.create_subscription(PolicyWeights, "/bench/weights", self.on_weights, WEIGHTS_QOS)
+
+    def on_image(self, msg: Image) -> None:
         pixels = image_to_numpy(msg)
-        ack.publish(Float64MultiArray(data=[float(msg.header.stamp.nanosec), float(pixels[0, 0, 0])]))
+        self.ack.publish(Float64MultiArray(data=[float(msg.header.stamp.nanosec), float(pixels[0, 0, 0])]))
 
-    def on_weights(msg):
+    def on_weights(self, msg: PolicyWeights) -> None:
         received = time.monotonic()
-        verified = verify_weights(msg, key)
-        ack.publish(Float64MultiArray(data=[float(verified.version), received, time.monotonic()]))
-
-    node.create_subscription(Image, "/bench/image", on_image, STEP_QOS)
-    node.create_subscription(PolicyWeights, "/bench/weights", on_weights, WEIGHTS_QOS)
-    executor = EventsExecutor()
-    executor.add_node(node)
-    try:
-        while rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        rclpy.try_shutdown()
+        verified = verify_weights(msg, self.key)
+        self.ack.publish(Float64MultiArray(data=[float(verified.version), received, time.monotonic()]))
 
 
 def percentiles_us(seconds: list[float]) -> dict[str, float]:
     return {"median_us": round(float(np.median(seconds)) * 1e6, 1),
             "p99_us": round(float(np.percentile(seconds, 99)) * 1e6, 1)}
+
+
+def time_conversions(repeats: int = 20) -> dict:
+    """Median ms to build the message, serialise, deserialise and read it back, per graph-sized message."""
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (8, 224, 224, 3), dtype=np.uint8)
+    t, n = 32, 8
+    f32 = lambda *shape: rng.standard_normal(shape).astype(np.float32)  # noqa: E731
+    rollout = Rollout(actor_id="actor0", policy_version=1, first_sequence=0,
+                      obs={"embedding": f32(t, n, 384), "proprio": f32(t, n, 9)}, actions=f32(t, n, 7),
+                      log_probs=f32(t, n), values=f32(t, n), rewards=f32(t, n), dones=f32(t, n), timeouts=f32(t, n),
+                      last_obs={"embedding": f32(n, 384), "proprio": f32(n, 9)}, last_values=f32(n),
+                      episode_returns=f32(4), episode_lengths=f32(4), episode_successes=f32(4))
+    cases = {"image_batch_8x224": (lambda: image_batch_msg(0, images), read_image_batch),
+             "rollout_32x8x393": (lambda: rollout_msg(rollout), read_rollout)}
+    results = {}
+    for name, (build, read) in cases.items():
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            msg = build()
+            read(deserialize_message(serialize_message(msg), type(msg)))
+            times.append(time.perf_counter() - start)
+        results[name] = {"bytes": len(serialize_message(msg)), "ms": round(float(np.median(times)) * 1e3, 2)}
+    return results
 
 
 def measure(count: int) -> dict:
@@ -126,7 +150,8 @@ def measure(count: int) -> dict:
         return results
     finally:
         far_side.send_signal(2)
-        far_side.wait(timeout=10)
+        if far_side.wait(timeout=10) != 0:
+            print(f"echo process exited {far_side.returncode}", file=sys.stderr)
         node.destroy_node()
         rclpy.try_shutdown()
 
@@ -137,9 +162,9 @@ def main() -> None:
     parser.add_argument("--echo", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.echo:
-        echo()
+        sys.exit(run_node(EchoNode, args=[]))
     else:
-        print(json.dumps(measure(args.count)))
+        print(json.dumps({**measure(args.count), "conversions": time_conversions()}))
 
 
 if __name__ == "__main__":

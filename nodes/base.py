@@ -100,7 +100,13 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
         executor = executor_type()
         executor.add_node(node)
         while rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
+            try:
+                executor.spin_once(timeout_sec=0.1)
+            except Exception:
+                if rclpy.ok():
+                    raise
+                # A callback that was running when the signal came finds its publishers' context shut down:
+                # a race with the shutdown, not a failure of the node.
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
