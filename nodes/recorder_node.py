@@ -137,6 +137,8 @@ class RecorderNode(PrecontrolNode):
             rec.msg_type = msg_type
         elif rec.subscription is not None:
             self.destroy_subscription(rec.subscription)
+            self.get_logger().info(f"re-subscribed {name} as {profile.reliability.name.lower()}, "
+                                   f"{profile.durability.name.lower()} to match its publishers")
         rec.qos = profile
         rec.subscription = self.create_subscription(
             rec.msg_type, name, lambda data, info, rec=rec: self.on_message(rec, data, info), profile, raw=True)

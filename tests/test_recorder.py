@@ -27,12 +27,14 @@ from rclpy.qos import QoSProfile, DurabilityPolicy
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float64MultiArray, String
 from precontrol_interfaces.msg import ActionBatch
-count, rate = int(sys.argv[1]), float(sys.argv[2])
+count, rate, linger = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
 rclpy.init()
 node = Node("test_publisher")
 weights = node.create_publisher(String, "/weights", QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
 weights.publish(String(data="weights-v1"))
-pubs = {"/camera/image": node.create_publisher(Image, "/camera/image", 10),
+latched = QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+pubs = {"/latched": node.create_publisher(String, "/latched", latched),
+        "/camera/image": node.create_publisher(Image, "/camera/image", 10),
         "/joint_states": node.create_publisher(JointState, "/joint_states", 10),
         "/commands": node.create_publisher(Float64MultiArray, "/commands", 10),
         "/actions": node.create_publisher(ActionBatch, "/actions", 10)}
@@ -55,13 +57,15 @@ for i in range(count):
     ab = ActionBatch(sequence=i, policy_version=7, num_envs=1, action_dim=2, actions=array.array("f", [i, i + 0.5]))
     ab.header.stamp = stamp
     pubs["/actions"].publish(ab)
+    if i < 5:
+        pubs["/latched"].publish(String(data=f"latched-{i}"))
     rclpy.spin_once(node, timeout_sec=0)
     time.sleep(1.0 / rate)
-time.sleep(1.0)
+time.sleep(linger)
 print("done", flush=True)
 """
 
-STREAMS = ["/camera/image:sensor_msgs/msg/Image", "/joint_states:sensor_msgs/msg/JointState",
+STREAMS = ["/latched:std_msgs/msg/String", "/camera/image:sensor_msgs/msg/Image", "/joint_states:sensor_msgs/msg/JointState",
            "/commands:std_msgs/msg/Float64MultiArray", "/actions:precontrol_interfaces/msg/ActionBatch"]
 
 
@@ -92,8 +96,8 @@ def wait_for_text(path: Path, text: str, proc: subprocess.Popen, timeout: float 
     raise TimeoutError(f"no {text!r} in {path}")
 
 
-def publish(tmp_path: Path, count=N, rate=100.0) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", PUBLISHER, str(count), str(rate)], cwd=ROOT,
+def publish(tmp_path: Path, count=N, rate=100.0, linger=1.0) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", PUBLISHER, str(count), str(rate), str(linger)], cwd=ROOT,
                             env=ros_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -150,6 +154,7 @@ def test_every_message_recorded_equal_to_what_was_published(recorded):
     check_stream_values(msgs, N)
     # The latched weights were published before the recorder subscribed: kept through transient_local.
     assert [m.data for m, _ in msgs["/weights"]] == ["weights-v1"]
+    assert [m.data for m, _ in msgs["/latched"]] == [f"latched-{i}" for i in range(5)]
     times = [t for _, t in msgs["/joint_states"]]
     assert times == sorted(times) and before < times[0] and times[-1] < after
 
@@ -178,6 +183,21 @@ def test_file_is_structured_like_rosbag2(recorded):
         assert "message_count: " in metadata["rosbag2"]["serialized_metadata"]
         for _, channel, message in reader.iter_messages(topics=["/commands"]):
             assert message.publish_time <= message.log_time < message.publish_time + 1_000_000_000
+
+
+def test_resubscribing_to_a_latched_topic_records_its_history_once(tmp_path):
+    bag_dir = tmp_path / "bag"
+    # Slow polling: the up-front (volatile) subscription receives /latched live first; the poll then finds
+    # the transient_local publisher and subscribes again, and the new subscription gets the history again.
+    recorder = start_recorder(bag_dir, tmp_path, all_topics="false", poll_period_s=5.0)
+    pub = publish(tmp_path, count=20, linger=6.0)
+    out, _ = pub.communicate(timeout=60)
+    assert pub.returncode == 0, out
+    assert stop(recorder) == 0
+    qos = BagReader(bag_dir).topics["/latched"].offered_qos_profiles
+    assert "durability: transient_local" in qos
+    assert [m.data for m, _ in rosbags_messages(bag_dir)["/latched"]] == [f"latched-{i}" for i in range(5)]
+    assert "re-subscribed /latched" in (tmp_path / "recorder.log").read_text()
 
 
 def test_sigkill_leaves_a_readable_file_and_recover_makes_it_whole(tmp_path):
