@@ -24,6 +24,8 @@ PRE_GRASP_DISTANCE = 0.1
 """Cabinet: distance in front of the handle from which the hand advances."""
 GRASP_OVERSHOOT = 0.008
 """Cabinet: how far past the handle bar's centre (towards the cabinet) the hand aims before closing."""
+LOST_GRIP_DISTANCE = 0.05
+"""Cabinet: a hand this far from the handle while pulling has lost it."""
 POSITION_TOLERANCE = 0.01
 """Metres within which a phase's waypoint counts as reached."""
 CLOSE_STEPS = 12
@@ -41,6 +43,15 @@ def frame_quaternion(approach: np.ndarray, opening: np.ndarray) -> list[float]:
     qy = np.copysign(np.sqrt(max(0.0, 1 - m[0, 0] + m[1, 1] - m[2, 2])) / 2, m[0, 2] - m[2, 0])
     qz = np.copysign(np.sqrt(max(0.0, 1 - m[0, 0] - m[1, 1] + m[2, 2])) / 2, m[1, 0] - m[0, 1])
     return [qx, qy, qz, w]
+
+
+def hand_postures(robot) -> tuple[np.ndarray, np.ndarray]:
+    """Open and closed hand joint targets: the Franka's finger limits; the Kuka's Allegro grasp postures."""
+    if robot.spec.name == "Kuka":
+        from sim.kuka_allegro import hand_posture
+        return np.array(hand_posture(0.0)), np.array(hand_posture(1.0))
+    n_arm = len(robot.arm_ids)
+    return robot.upper[n_arm:], robot.lower[n_arm:]
 
 
 class IKSolver:
@@ -91,6 +102,7 @@ class Controller:
         self.env, self.robot, self.task = env, env.robot, env.task
         self.ik = IKSolver(env)
         self.n_arm = len(self.robot.arm_ids)
+        self.hand_open, self.hand_closed = hand_postures(self.robot)
         self.phase, self.phase_steps = None, 0
 
     def act(self) -> np.ndarray:
@@ -122,7 +134,7 @@ class Controller:
         delta = np.asarray(position) - self.command
         self.command = self.command + delta * min(1.0, CARTESIAN_STEP / max(float(np.linalg.norm(delta)), 1e-9))
         q = self.ik.solve(self.robot.joint_state()[0], self.command, orientation)
-        q[self.n_arm:] = self.robot.upper[self.n_arm:] if hand_open else self.robot.lower[self.n_arm:]
+        q[self.n_arm:] = self.hand_open if hand_open else self.hand_closed
         step = self.robot.speed_scale * CONTROL_DT * ACTION_SCALE
         distance = float(np.linalg.norm(np.asarray(position) - self.hand()))
         return np.clip((q - self.robot.target) / step, -1.0, 1.0), distance
@@ -211,8 +223,8 @@ class CabinetController(Controller):
         else:
             target = handle + [min(0.05, self.task.travel + 0.02 - self.task.opening()), 0, 0]
             action, _ = self.move(target, self.ORIENTATION, hand_open=False)
-            if np.all(self.env.robot.joint_state()[0][self.n_arm:] < 0.003):
-                self.goto("hover")  # the fingers closed on nothing: the handle slipped out
+            if np.linalg.norm(self.hand() - handle) > LOST_GRIP_DISTANCE:
+                self.goto("hover")  # the handle slipped out of the hand: grasp again
         return action
 
 
