@@ -64,12 +64,28 @@ def make_limits(names, lower, upper, rate_hz: float, max_velocity, max_accelerat
                        max_tracking_error if max_tracking_error > 0 else np.inf)
 
 
+def max_braking_step(room: np.ndarray, change: np.ndarray) -> np.ndarray:
+    """Largest step s towards a limit `room` away from which the joint can still stop before it, slowing by at
+    most `change` per step: s + (s - c) + (s - 2c) + ... (the positive terms) <= room. Exact, per joint."""
+    room = np.maximum(room, 0.0)
+    estimate = (-change + np.sqrt(change * change + 8.0 * change * room)) / 2.0  # continuous approximation
+    best = np.zeros_like(room)
+    base = np.floor(estimate / change)
+    for m in (base - 1, base, base + 1):  # s in [m c, (m + 1) c): (m + 1) s - c m (m + 1) / 2 = room
+        m = np.maximum(m, 0.0)
+        s = (room + change * m * (m + 1) / 2.0) / (m + 1)
+        fits = (s >= m * change - 1e-15) & (s < (m + 1) * change + 1e-15)
+        best = np.where(fits, np.maximum(best, s), best)
+    return best
+
+
 class SafetyFilter:
     """desired target -> command within the limits; counts how often each limit changed the command.
 
-    Order: tracking error around the measured position, position limits, acceleration, velocity. The step is
-    taken from the previous command towards the clamped target, so a robot that starts outside the (margin-
-    shrunk) limits is walked back at the velocity limit, never jumped.
+    Order: tracking error around the measured position, position limits, acceleration, velocity, braking (near
+    a position limit the step shrinks so that the acceleration limit can still stop the joint at the limit),
+    and a final position clamp. Steps go from the previous command towards the clamped target, so a robot that
+    starts outside the (margin-shrunk) limits is walked back at the velocity limit, never jumped.
     """
 
     def __init__(self, limits: JointLimits):
@@ -86,18 +102,24 @@ class SafetyFilter:
     def __call__(self, desired: np.ndarray, measured: np.ndarray) -> np.ndarray:
         if self.previous is None:
             raise RuntimeError("SafetyFilter.start() must be called before the first command")
-        lim = self.limits
+        lim, previous = self.limits, self.previous
         target = np.clip(desired, measured - lim.max_tracking_error, measured + lim.max_tracking_error)
         self._count("tracking", target, desired)
         clamped = np.clip(target, lim.lower, lim.upper)
         self._count("position", clamped, target)
-        wanted = clamped - self.previous
+        wanted = clamped - previous
         step = np.clip(wanted, self.previous_step - lim.max_step_change, self.previous_step + lim.max_step_change)
         self._count("acceleration", step, wanted)
         limited = np.clip(step, -lim.max_step, lim.max_step)
         self._count("velocity", limited, step)
-        command = self.previous + limited
-        self.previous, self.previous_step = command, limited
+        if np.all(np.isfinite(lim.max_step_change)):
+            braked = np.clip(limited, -max_braking_step(previous - lim.lower, lim.max_step_change),
+                             max_braking_step(lim.upper - previous, lim.max_step_change))
+            self._count("braking", braked, limited)
+            limited = braked
+        # The hard position limit has the last word (never further out than the previous command was).
+        command = np.clip(previous + limited, np.minimum(lim.lower, previous), np.maximum(lim.upper, previous))
+        self.previous, self.previous_step = command, command - previous
         return command
 
     def _count(self, kind: str, after: np.ndarray, before: np.ndarray) -> None:

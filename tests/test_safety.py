@@ -109,3 +109,17 @@ def test_commander_holds_measured_position_on_stale_input_and_nan():
         raise RuntimeError("boom")
     failed = commander.tick(1.4, 1.4, 1.4, np.array([0.13, 0.021]), broken)
     assert failed.state == HOLDING and "boom" in failed.reason and np.all(np.isfinite(failed.command))
+
+
+def test_filter_brakes_before_a_position_limit_within_the_acceleration_limit():
+    lim = limits(max_acceleration=2.0)
+    change = lim.max_step_change[0]
+    f = SafetyFilter(lim)
+    f.start(np.array([0.5, 0.02]))
+    commands = [f(np.array([5.0, 0.02]), measured=np.array([0.5, 0.02])) for _ in range(200)]
+    trace = np.array([0.5] + [c[0] for c in commands])
+    steps = np.diff(trace)
+    assert trace.max() <= 1.0 and trace[-1] == pytest.approx(1.0)
+    assert np.max(np.abs(np.diff(np.concatenate([[0.0], steps])))) <= change * (1 + 1e-9)
+    assert np.max(steps) == pytest.approx(0.01)  # it did reach the velocity limit on the way
+    assert f.hits["braking"] > 0

@@ -1,0 +1,381 @@
+"""The policy node: a trained policy bundle driving a real (or stand-in) arm through ros2_control, safely.
+
+    python -m nodes.policy_node --ros-args -p bundle:=bundles/reach \
+        -p command_joints:="[panda_joint1, ..., panda_joint7]" [-p dry_run:=true]
+
+In: a camera (sensor_msgs/Image, rgb8 or bgr8, any size, SensorData QoS) and /joint_states (by joint name;
+extra joints ignored, missing ones reported). The encoder runs on each new image, in this process; every
+command period the policy (its mean: deterministic) turns the newest embedding and the newest joint state into
+a change of the joint targets, and nodes/safety.py turns that into a command within every limit, or a hold.
+Out: std_msgs/Float64MultiArray in the controller's joint order (forward_command_controller) or a one-point
+trajectory_msgs/JointTrajectory (joint_trajectory_controller); with dry_run, only to a shadow topic.
+Also: `estop` input (std_msgs/Bool, True latches), services `~/estop` and `~/reset` (std_srvs/Trigger), and a
+JSON status on `~/status` (std_msgs/String): state, input ages, inference latency, limit hits, counters.
+"""
+import array
+import json
+import sys
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from builtin_interfaces.msg import Duration
+from rclpy.qos import QoSProfile, qos_profile_sensor_data
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Bool, Float64MultiArray, String
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from learner.bundle import load_bundle
+from msgs_py.image import image_to_rgb
+from msgs_py.joints import joint_arrays
+from nodes.base import PrecontrolNode, run_node
+from nodes.safety import RUNNING, WAITING, CommandGate, SafeCommander, make_limits
+
+OUTPUTS = ("forward_command", "joint_trajectory")
+ENCODINGS = ("rgb8", "bgr8")
+# Commands and e-stops must arrive; a reliable reader also matches best-effort e-stop writers' reliable peers.
+RELIABLE = QoSProfile(depth=10)
+
+
+@dataclass
+class PolicyNodeConfig:
+    bundle: str = ""
+    """Policy bundle directory (python -m learner.bundle export); required."""
+    image_topic: str = "/camera/camera/color/image_raw"
+    """Camera image topic (realsense's colour stream by default)."""
+    joint_states_topic: str = "/joint_states"
+    """sensor_msgs/JointState, as joint_state_broadcaster publishes it."""
+    output: str = "forward_command"
+    """"forward_command" (Float64MultiArray) or "joint_trajectory" (JointTrajectory, one point)."""
+    command_topic: str = "/forward_position_controller/commands"
+    """Where commands go (for joint_trajectory: e.g. /joint_trajectory_controller/joint_trajectory)."""
+    command_joints: list[str] = field(default_factory=list)
+    """The controller's joints, in its order; each must be a bundle joint. Empty: the bundle's joints."""
+    rate_hz: float = 0.0
+    """Command rate (a fixed-rate timer: never faster); 0: the bundle's control rate, 1/dt (60 Hz for PixMC)."""
+    dry_run: bool = False
+    """Publish only to shadow_topic, never to command_topic (no command publisher is created)."""
+    shadow_topic: str = "~/dry_run_commands"
+    """Topic of the dry-run commands (same message type as the output)."""
+    max_velocity: float = 0.5
+    """Arm joint velocity limit, rad/s (PixMC's policies move up to 7.5 rad/s: not on hardware)."""
+    hand_max_velocity: float = 0.02
+    """Velocity limit of the bundle's non-arm joints (Franka fingers: m/s)."""
+    joint_max_velocity: list[float] = field(default_factory=list)
+    """Per-joint velocity limits in command_joints order, replacing the two above; empty: not used."""
+    max_acceleration: float = 2.0
+    """Joint acceleration limit (per s^2) on the commanded motion; 0: none."""
+    max_step: float = 0.0
+    """Largest change of a joint's command per period (rad); 0: only the velocity limit x period."""
+    limit_margin: float = 0.03
+    """Fraction of each joint's range kept clear at both ends (3% keeps a real Panda inside its datasheet
+    limits, which are tighter than pybullet_data's URDF)."""
+    lower_limits: list[float] = field(default_factory=list)
+    """Tighter lower position limits in command_joints order (the tighter of these and the bundle's wins)."""
+    upper_limits: list[float] = field(default_factory=list)
+    """Tighter upper position limits in command_joints order."""
+    max_tracking_error: float = 0.2
+    """Largest distance between a command and the measured position (rad); 0: none."""
+    image_timeout: float = 0.5
+    """Hold when the newest camera image is older than this (seconds, by receive time)."""
+    joint_timeout: float = 0.25
+    """Hold when the newest joint state is older than this (seconds, by receive time)."""
+    estop_topic: str = "/estop"
+    """std_msgs/Bool: True latches an e-stop hold until ~/reset."""
+    status_rate_hz: float = 5.0
+    """JSON status messages per second on ~/status (also sent on every state change)."""
+    trajectory_point_time: float = 0.0
+    """time_from_start of the trajectory point (seconds); 0: one command period."""
+    precision: str = "auto"
+    """Encoder precision: "auto" (bf16 where the CPU/GPU computes it natively), "fp32" or "bf16"."""
+    device: str = "cpu"
+    """Torch device for the encoder ("cpu", "cuda")."""
+    torch_threads: int = 1
+    """Torch CPU threads for inference."""
+    trace: bool = False
+    """Publish ~/trace (JSON per command: the image stamp it used), for bench/policy_latency.py."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    rgb: np.ndarray
+    stamp: object
+    """The image's header stamp (builtin_interfaces/Time)."""
+    received: float
+    """time.monotonic() at arrival: the watchdog's clock (robot and camera clocks may differ from ours)."""
+    sequence: int
+
+
+@dataclass(frozen=True)
+class Embedded:
+    embedding: np.ndarray
+    received: float
+    stamp: object
+    sequence: int
+
+
+class EncoderWorker:
+    """Runs the encoder on the newest camera frame in a thread of its own, so that the fixed-rate command timer
+    never waits for inference; a frame that arrives while the encoder is busy replaces the waiting one (counted
+    in `skipped`): the policy always sees the newest image, and the watchdog sees how old it is."""
+
+    def __init__(self, embed, on_done, logger):
+        self.embed, self.on_done, self.logger = embed, on_done, logger
+        self.pending: Frame | None = None
+        self.sequence = 0
+        self.skipped = 0
+        self.condition = threading.Condition()
+        self.closed = False
+        self.thread = threading.Thread(target=self._run, name="encoder", daemon=True)
+        self.thread.start()
+
+    def submit(self, rgb: np.ndarray, stamp, received: float) -> None:
+        with self.condition:
+            if self.pending is not None:
+                self.skipped += 1
+            self.sequence += 1
+            self.pending = Frame(rgb, stamp, received, self.sequence)
+            self.condition.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self.condition:
+                self.condition.wait_for(lambda: self.pending is not None or self.closed)
+                if self.closed:
+                    return
+                frame, self.pending = self.pending, None
+            started = time.perf_counter()
+            try:
+                embedding = self.embed(frame.rgb)
+            except Exception as error:  # a frame the encoder cannot take must not end the thread
+                self.logger.error(f"encoder failed on a frame: {type(error).__name__}: {error}",
+                                  throttle_duration_sec=5.0)
+                continue
+            self.on_done(frame, embedding, time.perf_counter() - started)
+
+    def close(self) -> None:
+        with self.condition:
+            self.closed = True
+            self.condition.notify()
+        self.thread.join(timeout=5.0)
+
+
+def percentiles(values) -> dict[str, float]:
+    if not values:
+        return {"p50": None, "p99": None}
+    p50, p99 = np.percentile(np.asarray(values), [50, 99])
+    return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}
+
+
+class PolicyNode(PrecontrolNode):
+    def __init__(self):
+        super().__init__("policy", PolicyNodeConfig)
+        cfg = self.config
+        if not cfg.bundle:
+            raise ValueError("parameter 'bundle' is required: the directory written by python -m learner.bundle export")
+        if cfg.output not in OUTPUTS:
+            raise ValueError(f"parameter 'output' must be one of {OUTPUTS}, got {cfg.output!r}")
+        torch.set_num_threads(cfg.torch_threads)
+        self.bundle = load_bundle(cfg.bundle, precision=cfg.precision, device=cfg.device)
+        self.get_logger().info(self.bundle.summary())
+        joints = self.bundle.joint_names
+        self.command_joints = tuple(cfg.command_joints) or joints
+        unknown = [j for j in self.command_joints if j not in joints]
+        if unknown:
+            raise ValueError(f"command_joints {unknown} are not joints of the policy ({list(joints)})")
+        self.command_index = np.array([joints.index(j) for j in self.command_joints], np.intp)
+        self.rate_hz = cfg.rate_hz or 1.0 / self.bundle.action.dt
+        self.commander = SafeCommander(self._limits(), CommandGate(cfg.image_timeout, cfg.joint_timeout))
+        lim = self.commander.filter.limits
+        self.get_logger().info(
+            f"commanding {list(self.command_joints)} at {self.rate_hz:.1f} Hz on "
+            f"{self.resolve_topic_name(cfg.shadow_topic if cfg.dry_run else cfg.command_topic)} ({cfg.output}"
+            f"{', DRY RUN' if cfg.dry_run else ''}); per-step limit {np.round(lim.max_step, 5).tolist()}, "
+            f"positions {np.round(lim.lower, 3).tolist()} .. {np.round(lim.upper, 3).tolist()}")
+
+        self.embedded: Embedded | None = None  # replaced whole by the encoder thread, read by the timer
+        self.used_sequence = -1
+        self.non_finite_embeddings = 0  # counted by the encoder thread (self.counts belongs to the executor's)
+        self.position = self.velocity = self.joint_time = None
+        self.missing_joints: list[str] = []
+        self.counts: Counter[str] = Counter()
+        self.embed_ms, self.act_ms = deque(maxlen=300), deque(maxlen=300)
+        self.encoder_worker = EncoderWorker(self.bundle.embed, self.on_embedding, self.get_logger())
+
+        message_type = Float64MultiArray if cfg.output == "forward_command" else JointTrajectory
+        self.command_publisher = self.create_publisher(
+            message_type, cfg.shadow_topic if cfg.dry_run else cfg.command_topic, RELIABLE)
+        self.status_publisher = self.create_publisher(String, "~/status", RELIABLE)
+        self.trace_publisher = self.create_publisher(String, "~/trace", QoSProfile(depth=100)) if cfg.trace else None
+        self.subscribe(Image, cfg.image_topic, self.on_image, qos_profile_sensor_data)
+        self.subscribe(JointState, cfg.joint_states_topic, self.on_joint_state, qos_profile_sensor_data)
+        self.subscribe(Bool, cfg.estop_topic, self.on_estop, RELIABLE)
+        self.create_service(Trigger, "~/estop", self.on_estop_service)
+        self.create_service(Trigger, "~/reset", self.on_reset_service)
+        self.create_timer(1.0 / self.rate_hz, self.on_tick_guarded)
+        self.create_timer(1.0 / cfg.status_rate_hz, self.publish_status)
+
+    def _limits(self):
+        cfg, bundle = self.config, self.bundle
+        n = len(self.command_joints)
+        lower = bundle.observation.lower[self.command_index]
+        upper = bundle.observation.upper[self.command_index]
+        arm = set(bundle.meta["observation"].get("arm_joints", bundle.joint_names))
+        velocity = np.array([cfg.max_velocity if j in arm else cfg.hand_max_velocity for j in self.command_joints])
+        for name, values in (("joint_max_velocity", cfg.joint_max_velocity), ("lower_limits", cfg.lower_limits),
+                             ("upper_limits", cfg.upper_limits)):
+            if values and len(values) != n:
+                raise ValueError(f"parameter {name!r} needs {n} values (command_joints order), got {len(values)}")
+        if cfg.joint_max_velocity:
+            velocity = np.array(cfg.joint_max_velocity)
+        limits = make_limits(self.command_joints, lower, upper, self.rate_hz, velocity, cfg.max_acceleration,
+                             cfg.max_step, cfg.limit_margin, cfg.max_tracking_error)
+        # User limits may only tighten: the margin-shrunk bundle limits still apply.
+        new_lower = np.maximum(limits.lower, cfg.lower_limits) if cfg.lower_limits else limits.lower
+        new_upper = np.minimum(limits.upper, cfg.upper_limits) if cfg.upper_limits else limits.upper
+        if np.any(new_upper <= new_lower):
+            raise ValueError(f"position limits leave no room: lower {new_lower.tolist()}, upper {new_upper.tolist()}")
+        return type(limits)(limits.names, new_lower, new_upper, limits.max_step, limits.max_step_change,
+                            limits.max_tracking_error)
+
+    # ------------------------------------------------------------------------------------------ inputs
+
+    def on_image(self, msg: Image) -> None:
+        if msg.encoding not in ENCODINGS:
+            self.counts["rejected_images"] += 1
+            self.get_logger().error(
+                f"refusing camera images with encoding {msg.encoding!r} ({self.counts['rejected_images']} so far): "
+                f"the policy needs one of {ENCODINGS}; holding until they arrive", throttle_duration_sec=5.0)
+            return
+        self.encoder_worker.submit(image_to_rgb(msg), msg.header.stamp, time.monotonic())
+        self.counts["images"] += 1
+
+    def on_embedding(self, frame: Frame, embedding: np.ndarray, seconds: float) -> None:
+        """Called by the encoder thread with each finished embedding."""
+        self.embed_ms.append(1e3 * seconds)
+        if not np.all(np.isfinite(embedding)):  # the watchdog holds on the previous one going stale
+            self.non_finite_embeddings += 1
+            self.get_logger().error("the encoder produced a non-finite embedding; dropped", throttle_duration_sec=5.0)
+            return
+        self.embedded = Embedded(embedding, frame.received, frame.stamp, frame.sequence)
+
+    def on_joint_state(self, msg: JointState) -> None:
+        try:
+            position, velocity = joint_arrays(msg, list(self.bundle.joint_names))
+        except ValueError:
+            self.missing_joints = [j for j in self.bundle.joint_names if j not in msg.name]
+            raise
+        if not np.all(np.isfinite(position)) or (velocity is not None and not np.all(np.isfinite(velocity))):
+            raise ValueError("joint state has non-finite positions or velocities")
+        if velocity is None:  # the proprio needs velocities: zero is the honest guess for a robot holding still
+            velocity = np.zeros_like(position)
+            self.get_logger().warning("joint states carry no velocities; the policy sees zeros",
+                                      throttle_duration_sec=30.0)
+        self.position, self.velocity, self.joint_time = position, velocity, time.monotonic()
+        self.missing_joints = []
+
+    def on_estop(self, msg: Bool) -> None:
+        was = self.commander.gate.estop_input
+        self.commander.gate.set_estop_input(bool(msg.data))
+        if bool(msg.data) != was:
+            self.get_logger().warning(f"e-stop input {'ACTIVE' if msg.data else 'released (reset to resume)'}")
+
+    def on_estop_service(self, request, response):
+        self.commander.gate.estop("e-stop service")
+        self.get_logger().warning("e-stop engaged by service")
+        response.success, response.message = True, "e-stopped: holding until ~/reset"
+        return response
+
+    def on_reset_service(self, request, response):
+        response.success, response.message = self.commander.gate.reset()
+        self.get_logger().warning(f"reset requested: {response.message}")
+        return response
+
+    # ----------------------------------------------------------------------------------------- command
+
+    def propose(self, previous: np.ndarray) -> np.ndarray:
+        """The policy's next target for the command joints: previous command + its delta."""
+        started = time.perf_counter()
+        action = self.bundle.act(self.current.embedding, self.position, self.velocity)
+        self.act_ms.append(1e3 * (time.perf_counter() - started))
+        return previous + self.bundle.action.delta(action)[self.command_index]
+
+    def on_tick_guarded(self) -> None:
+        try:
+            self.on_tick()
+        except Exception as error:  # a bug here must not end the node: the next period tries again
+            self.counts["tick_errors"] += 1
+            self.get_logger().error(f"command period failed ({self.counts['tick_errors']} so far): "
+                                    f"{type(error).__name__}: {error}", throttle_duration_sec=1.0)
+
+    def on_tick(self) -> None:
+        measured = None if self.position is None else self.position[self.command_index]
+        embedded = self.current = self.embedded  # one snapshot per tick: the thread may replace it meanwhile
+        image_time = None if embedded is None else embedded.received
+        tick = self.commander.tick(time.monotonic(), image_time, self.joint_time, measured, self.propose)
+        if tick.changed:
+            line = f"state {tick.state}" + (f": {tick.reason}" if tick.reason else "")
+            if tick.state in (RUNNING, WAITING):  # rclpy wants one severity per call site
+                self.get_logger().info(line)
+            else:
+                self.get_logger().warning(line + (" (holding the measured position)" if tick.command is not None
+                                                  else " (no measured position to hold yet: sending nothing)"))
+            self.publish_status()
+        if tick.command is None:
+            return
+        if not np.all(np.isfinite(tick.command)):  # cannot happen past SafeCommander; never publish one anyway
+            self.counts["non_finite_blocked"] += 1
+            return
+        self.command_publisher.publish(self.command_message(tick.command))
+        self.counts["commands"] += 1
+        if tick.state == RUNNING and embedded.sequence != self.used_sequence:
+            self.used_sequence = embedded.sequence
+            if self.trace_publisher is not None:  # the first command computed from this image
+                self.trace_publisher.publish(String(data=json.dumps({
+                    "command": self.counts["commands"], "published_ns": time.time_ns(),
+                    "image_stamp_ns": embedded.stamp.sec * 10**9 + embedded.stamp.nanosec,
+                    "image_to_command_ms": 1e3 * (time.monotonic() - embedded.received)})))
+
+    def command_message(self, command: np.ndarray):
+        if self.config.output == "forward_command":
+            return Float64MultiArray(data=array.array("d", command.tobytes()))
+        seconds = self.config.trajectory_point_time or 1.0 / self.rate_hz
+        point = JointTrajectoryPoint(positions=array.array("d", command.tobytes()),
+                                     time_from_start=Duration(sec=int(seconds), nanosec=int(seconds % 1 * 1e9)))
+        return JointTrajectory(joint_names=list(self.command_joints), points=[point])
+
+    def status(self) -> dict:
+        now = time.monotonic()
+        commander = self.commander
+
+        def age(t):
+            return None if t is None else round(now - t, 4)
+        return {
+            "state": commander.state, "reason": commander.reason, "dry_run": self.config.dry_run,
+            "rate_hz": self.rate_hz, "command_joints": list(self.command_joints),
+            "image_age_s": age(None if self.embedded is None else self.embedded.received), "joint_age_s": age(self.joint_time),
+            "estop_input": commander.gate.estop_input, "estop_latched": commander.gate.estop_reason is not None,
+            "inference_ms": {"embed": percentiles(self.embed_ms), "policy": percentiles(self.act_ms)},
+            "limit_hits": dict(commander.filter.hits), "counts": {**self.counts, **commander.counts},
+            "malformed_messages": dict(self.malformed_messages), "missing_joints": self.missing_joints,
+            "frames_skipped": self.encoder_worker.skipped, "non_finite_embeddings": self.non_finite_embeddings,
+        }
+
+    def publish_status(self) -> None:
+        self.status_publisher.publish(String(data=json.dumps(self.status())))
+
+    def destroy_node(self):
+        self.encoder_worker.close()
+        super().destroy_node()
+
+
+def main() -> None:
+    sys.exit(run_node(PolicyNode))
+
+
+if __name__ == "__main__":
+    main()

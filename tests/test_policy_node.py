@@ -1,0 +1,141 @@
+"""Acceptance test of the policy node against a stand-in robot, each a real rclpy process over real DDS.
+
+The stand-in publishes /joint_states in another joint order with extra joints and a 640x480 bgr8 camera at
+30 Hz (SensorData QoS), and applies the commands it receives on /forward_position_controller/commands. The
+policy (random encoder, an actor pushed to saturate joint 4 up and joint 7 down) must command at the configured
+rate, in the controller's order, within every limit; hold the measured position when the camera stops; and
+keep an e-stop latched until reset.
+"""
+import json
+
+import numpy as np
+import pytest
+from std_msgs.msg import Bool
+from std_srvs.srv import SetBool, Trigger
+
+from policy_fixtures import make_bundle
+from policy_probe import Probe, start_policy_node, start_standin, stop
+
+ARM = [f"panda_joint{i}" for i in range(1, 8)]
+CONTROLLER = ARM[::-1]          # the stand-in's controller order: joint7 first
+RATE = 30.0
+MAX_VELOCITY = 0.5
+MAX_ACCELERATION = 2.0
+MARGIN = 0.03
+IMAGE_TIMEOUT = 0.5
+HOME = {"panda_joint4": -2.098, "panda_joint7": -2.356}
+BIAS = [0.0, 0.0, 0.0, 3.0, 0.0, 0.0, -3.0, 0.0, 0.0]   # joint 4 up, joint 7 down, at full speed
+
+
+@pytest.fixture(scope="module")
+def graph(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("policy_node")
+    bundle = make_bundle(tmp, BIAS)
+    standin = start_standin(tmp / "standin.log")
+    policy = start_policy_node(bundle, tmp / "policy.log", f"command_joints:=[{', '.join(CONTROLLER)}]",
+                               f"rate_hz:={RATE}", f"max_velocity:={MAX_VELOCITY}",
+                               f"max_acceleration:={MAX_ACCELERATION}", f"limit_margin:={MARGIN}",
+                               f"image_timeout:={IMAGE_TIMEOUT}", "status_rate_hz:=10.0")
+    probe = Probe()
+    meta = json.loads((bundle / "bundle.json").read_text())
+    try:
+        yield probe, meta, tmp, policy
+    finally:
+        probe.close()
+        codes = stop(policy), stop(standin)
+        log = (tmp / "policy.log").read_text()
+        assert codes == (0, 0), f"exit codes {codes}\n{log}"
+        assert "Traceback" not in log, log
+
+
+def limits(meta):
+    names = meta["observation"]["joint_names"]
+    lower = np.array([meta["observation"]["lower"][names.index(j)] for j in CONTROLLER])
+    upper = np.array([meta["observation"]["upper"][names.index(j)] for j in CONTROLLER])
+    span = upper - lower
+    return lower + MARGIN * span, upper - MARGIN * span
+
+
+def assert_holding_measured(probe: Probe, since: float):
+    """Every command after `since` equals the stand-in's measured positions (controller order), unchanging."""
+    probe.spin_for(0.5)
+    held = probe.commands_since(since)
+    assert len(held) >= 0.5 * RATE * 0.8, f"only {len(held)} hold commands in 0.5 s"
+    assert all(np.array_equal(c, held[0]) for c in held), "hold commands change"
+    np.testing.assert_array_equal(held[-1], probe.measured(CONTROLLER))
+
+
+def test_commands_rate_order_limits_hold_and_estop(graph):
+    probe, meta, tmp, policy = graph
+    assert probe.spin_until(lambda: probe.status.get("state") == "running", timeout=120), \
+        f"policy node never ran: {probe.status}\n{(tmp / 'policy.log').read_text()}"
+    assert probe.spin_until(lambda: probe.commands, timeout=5), "running, but no commands arrive"
+    start = probe.commands[0][0]
+
+    # --- running: rate, order, limits (let the arm run into joint 7's lower limit)
+    probe.spin_for(3.0)
+    window = [(t, c) for t, c in probe.commands if t >= start + 0.5]
+    duration = window[-1][0] - window[0][0]
+    rate = (len(window) - 1) / duration
+    assert RATE * 0.85 <= rate <= RATE * 1.05, f"{rate:.1f} commands/s, configured {RATE}"
+    commands = np.array([c for _, c in probe.commands])
+    assert commands.shape[1] == 7
+    lower, upper = limits(meta)
+    outside = np.argwhere((commands < lower - 1e-9) | (commands > upper + 1e-9))
+    assert outside.size == 0, f"commands outside the limits at (command, joint) {outside[:5].tolist()}: " \
+        f"{[commands[i, j] for i, j in outside[:5]]}"
+    steps = np.diff(commands, axis=0)
+    assert np.max(np.abs(steps)) <= MAX_VELOCITY / RATE + 1e-9
+    assert np.max(np.abs(np.diff(steps, axis=0))) <= MAX_ACCELERATION / RATE ** 2 + 1e-9
+    # Controller order: joint7 (index 0) went down from its home, joint4 (index 3) up, the rest much less.
+    assert abs(commands[0, 0] - HOME["panda_joint7"]) <= MAX_VELOCITY / RATE
+    assert commands[-1, 0] < HOME["panda_joint7"] - 0.3 and commands[-1, 3] > HOME["panda_joint4"] + 0.3
+    moved = np.abs(commands[-1] - commands[0])
+    assert moved[3] > 2 * np.max(moved[[1, 2, 4, 5, 6]]), moved
+    assert probe.spin_until(lambda: probe.commands[-1][1][0] == pytest.approx(lower[0], abs=1e-9), timeout=5), \
+        "joint 7 never reached its (margin-shrunk) lower limit"
+    assert probe.status["limit_hits"].get("position", 0) > 0 and probe.status["limit_hits"]["velocity"] > 0
+
+    # --- camera stops: hold the measured position within the timeout, and say so
+    assert probe.call(SetBool, "/standin_robot/camera", SetBool.Request(data=False)).success
+    stopped = probe.commands[-1][0]
+    assert probe.spin_until(lambda: probe.status.get("state") == "holding", timeout=IMAGE_TIMEOUT + 1.0)
+    assert "camera image" in probe.status["reason"]
+    first_still = next(t for (t, c), (_, prev) in zip(probe.commands[1:], probe.commands)
+                       if t > stopped and np.array_equal(c, prev))
+    assert first_still - stopped <= IMAGE_TIMEOUT + 0.35, f"hold began {first_still - stopped:.2f} s after the stop"
+    assert_holding_measured(probe, probe.commands[-1][0])
+
+    # --- camera back: resumes by itself, from the held position
+    assert probe.call(SetBool, "/standin_robot/camera", SetBool.Request(data=True)).success
+    assert probe.spin_until(lambda: probe.status.get("state") == "running", timeout=5)
+    resumed = probe.commands[-1][0]
+    assert probe.spin_until(lambda: len(probe.commands_since(resumed)) > 10, timeout=3)
+    moving = probe.commands_since(resumed)
+    assert moving[-1][3] > moving[0][3], "joint 4 does not move after the camera came back"
+
+    # --- e-stop: latches through the input going false, until an explicit reset
+    probe.estop.publish(Bool(data=True))
+    assert probe.spin_until(lambda: probe.status.get("state") == "estopped", timeout=2)
+    assert not probe.call(Trigger, "/policy/reset", Trigger.Request()).success  # input still active
+    probe.estop.publish(Bool(data=False))
+    probe.spin_for(1.0)
+    assert probe.status["state"] == "estopped" and probe.status["estop_latched"]
+    assert_holding_measured(probe, probe.commands[-1][0])
+    reset = probe.call(Trigger, "/policy/reset", Trigger.Request())
+    assert reset.success, reset.message
+    assert probe.spin_until(lambda: probe.status.get("state") == "running", timeout=2)
+    after = probe.commands[-1][0]
+    assert probe.spin_until(lambda: len(probe.commands_since(after)) > 10, timeout=3)
+    moving = probe.commands_since(after)
+    assert moving[-1][3] > moving[0][3]
+
+    # --- the service e-stop latches too; every command ever sent was finite and within the position limits
+    assert probe.call(Trigger, "/policy/estop", Trigger.Request()).success
+    assert probe.spin_until(lambda: probe.status.get("state") == "estopped", timeout=2)
+    everything = np.array([c for _, c in probe.commands])
+    assert np.all(np.isfinite(everything))
+    assert np.all(everything >= lower - 1e-9) and np.all(everything <= upper + 1e-9)
+    status = probe.status
+    assert status["counts"]["holds"] >= 3 and status["inference_ms"]["embed"]["p50"] > 0
+    assert status["missing_joints"] == [] and not status["malformed_messages"]
