@@ -32,6 +32,20 @@ def test_observation_dimensions(task):
         env.close()
 
 
+@pytest.mark.parametrize("task,state_dim", [("KukaReach", 55), ("KukaCabinet", 77), ("KukaPick", 77),
+                                            ("KukaMove", 82)])
+def test_kuka_dimensions_follow_pixmc(task, state_dim):
+    env = make_vec_env(EnvConfig(task=task, num_envs=1, image_size=8, seed=0))
+    try:
+        obs = env.step(np.zeros((1, 23), np.float32))[0]
+        assert (env.action_dim, env.proprio_dim, env.state_dim) == (23, 46, state_dim)
+        assert obs.state.shape == (1, state_dim) and obs.image.shape == (1, 8, 8, 3)
+        hand = env.envs[0].task.hand()
+        np.testing.assert_allclose(obs.state[0, 46:49], hand, atol=1e-6)  # PixMC's Kuka state starts with the hand
+    finally:
+        env.close()
+
+
 def test_proprio_is_scaled_positions_and_tenth_of_velocities():
     env = make_vec_env(EnvConfig(task="FrankaReach", num_envs=1, image_size=0, seed=3))
     try:
