@@ -44,6 +44,10 @@ class ActorNodeConfig:
     """"pixels" (embedding + proprio) or "oracle" (EnvStep state)"""
     horizon: int = 32
     """steps per rollout chunk (MVP: 32)"""
+    chunks_per_version: int = 0
+    """chunks sent under one policy version before the actor waits for a newer one. 1, with the learner's
+    samples_per_update = actors x envs x horizon, is synchronous PPO as MVP runs it (policy lag 0); 0 = never
+    wait (asynchronous: the sims never idle during updates, chunks lag 1-2 versions)"""
     seed: int = 0
     """seed of action sampling"""
     torch_threads: int = 1
@@ -75,6 +79,7 @@ class ActorNode(PrecontrolNode):
         self.policy_config: dict = {}
         self.version = -1
         self.pending_weights = None
+        self.chunks_this_version = 0
         self.chunk: ChunkAssembler | None = None
         self.step = None                # the EnvStep waiting to be acted on: (key, arrays, msg header)
         self.embeddings = {}            # key -> (N, D) embeddings waiting for their EnvStep
@@ -120,6 +125,7 @@ class ActorNode(PrecontrolNode):
             self.obs_dims = {key: shape[0] for key, shape in shapes.items()}
         self.policy.load_state_dict(weights.state_dict)  # strict: a missing or extra tensor raises
         self.policy_config, self.version = weights.config, weights.version
+        self.chunks_this_version = 0
         self.diagnostics.count("weights_applied")
         self.diagnostics.set("policy_version", self.version)
         self.diagnostics.sample("weights_apply_latency_s", (time.time_ns() - weights.published_ns) / 1e9)
@@ -172,14 +178,17 @@ class ActorNode(PrecontrolNode):
         obs = self.observation(self.step)
         if obs is None:
             return
-        (key, arrays), self.step = self.step, None
-        for old in [k for k in self.embeddings if k[0] == key[0] and k[1] <= key[1] or k[0] != key[0]]:
+        key, arrays = self.step
+        self.record_outcome(key, arrays, obs)  # books a step once, however often try_act sees it
+        if self.chunk.empty and self.pending_weights is not None:
+            self.apply_weights()
+        if self.chunk.empty and 0 < self.config.chunks_per_version <= self.chunks_this_version:
+            return  # synchronous mode: the step waits for the policy the learner makes from this chunk
+        self.step = None
+        for old in [k for k in self.embeddings if k[0] != key[0] or k[1] <= key[1]]:
             if old != key:
                 self.diagnostics.count("stale_frames")
             del self.embeddings[old]
-        self.record_outcome(key, arrays, obs)
-        if self.chunk.empty and self.pending_weights is not None:
-            self.apply_weights()
         tensors = {k: torch.as_tensor(np.asarray(v), dtype=torch.float32) for k, v in obs.items()}
         with torch.no_grad():
             actions, log_probs, values = self.policy.act(tensors)
@@ -214,6 +223,7 @@ class ActorNode(PrecontrolNode):
             msg.header.stamp = self.get_clock().now().to_msg()
             self.rollout_pub.publish(msg)
             self.diagnostics.count("chunks_sent")
+            self.chunks_this_version += 1
             self.diagnostics.count("env_steps", chunk.horizon * chunk.num_envs)
             chunk.reset()
 

@@ -47,7 +47,7 @@ class SimNodeConfig:
     """include the oracle state in EnvStep (oracle runs ask for it)"""
     publish_views: bool = True
     """publish the per-env camera and joint-state topics (best effort: nobody listening costs little)"""
-    step_timeout_s: float = 2.0
+    step_timeout_s: float = 5.0
     """how long to wait for a step's actions before counting a timeout and publishing the step again"""
     diagnostics_period_s: float = 5.0
     """how often counters and latencies are published and written"""

@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def small_graph(tmp_path: Path, total_steps: int, **overrides) -> Path:
-    """Two sim nodes x 3 envs, chunks of 8 steps, an update per 96 samples."""
+    """Two sim nodes x 3 envs, chunks of 8 steps, an update per 96 samples (asynchronous actors)."""
     config = {
         "task": "FrankaReach", "obs_kind": "oracle", "num_sim_nodes": 2, "envs_per_sim_node": 3,
         "domain_id": int(os.environ["ROS_DOMAIN_ID"]), "stop_timeout_s": 5.0,
@@ -72,18 +72,24 @@ def events(run_dir: Path) -> list[dict]:
 
 
 def test_oracle_graph_trains_with_exact_pairing(tmp_path):
+    """Synchronous PPO (each actor waits for the policy made from its chunk): policy lag 0."""
     run_dir = tmp_path / "run"
-    output = finish(start(small_graph(tmp_path, total_steps=480), run_dir), timeout=180)
+    config = small_graph(tmp_path, total_steps=240)
+    data = json.loads(config.read_text())
+    data["learner"]["samples_per_update"] = 48                  # one chunk of each actor
+    data["parameters"]["actor"]["chunks_per_version"] = 1
+    config.write_text(json.dumps(data))
+    output = finish(start(config, run_dir), timeout=180)
     assert "exit learner returncode=0" in output, output
 
     metrics = rows(run_dir)
     assert [r["version"] for r in metrics] == [1, 2, 3, 4, 5], output
-    assert metrics[-1]["global_step"] >= 480
-    assert all(r["policy_lag/max"] <= 2 for r in metrics)
+    assert metrics[-1]["global_step"] == 240
+    assert all(r["policy_lag/max"] == 0 for r in metrics)
     assert (run_dir / "metrics" / "metrics.csv").read_text().startswith("global_step,")
     assert (run_dir / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     final = json.loads((run_dir / "eval.json").read_text())["final (deterministic)"]
-    assert final["episodes"] == 2 and final["env_steps"] >= 480
+    assert final["episodes"] == 2 and final["env_steps"] == 240
     assert (run_dir / "checkpoints" / "iter_000005.safetensors").exists()
     assert any(p.suffix == ".mcap" for p in (run_dir / "bag").iterdir())
 
@@ -96,7 +102,7 @@ def test_oracle_graph_trains_with_exact_pairing(tmp_path):
         assert actor.get("counters/stale_frames", 0) == 0 and actor.get("counters/weights_rejected", 0) == 0
         assert not any(name.startswith("malformed/") for name in sim | actor)
     learner = diagnostics(run_dir, "learner")
-    assert learner["counters/chunks_accepted"] >= 480 // 24
+    assert learner["counters/chunks_accepted"] == 10 and "counters/chunks_dropped_lag" not in learner
 
 
 def test_killed_sim_node_is_restarted_and_learning_goes_on(tmp_path):
