@@ -88,7 +88,13 @@ class PeriodicEvaluation(BaseCallback):
 
     def _on_rollout_start(self):
         # A rollout starts right after an update: the same point at which precontrol's trainer evaluates.
-        if self.num_timesteps < self.next_eval:
+        self._evaluate_when_due()
+
+    def _on_training_end(self):
+        self._evaluate_when_due()
+
+    def _evaluate_when_due(self):
+        if self.num_timesteps < self.next_eval or self.reached_at is not None:
             return
         self.next_eval += self.args.eval_interval
         eval_started = time.perf_counter()
