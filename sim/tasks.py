@@ -7,8 +7,9 @@ Oracle state (after the robot's proprio, 2J numbers), per task:
 - Cabinet: fingertips (3K), handle (3), handle - each fingertip (3K), 0.4 - opening (1)   Franka 34
 - Pick:    fingertips (3K), object (3), object - each fingertip (3K), goal z - object z (1) Franka 34
 - Move:    fingertips (3K), object (3), goal (3), object - each fingertip (3K), goal - object (3)  Franka 39
-K = number of fingertip links (Franka 2); a spec with more than 2 fingertips (Kuka) also gets the hand
-position (3) first in the task state, as PixMC's Kuka tasks do.
+K = number of fingertip links (Franka 2, Kuka 4); with more than 2 fingertips (Kuka) the task state also
+starts with the hand position (3), as PixMC's Kuka tasks do (PixMC: the palm origin; here: the ee link).
+"hand" is always the RobotSpec's ee_link (Franka: panda_grasptarget; Kuka: the grasp point).
 """
 from dataclasses import dataclass
 from pathlib import Path
