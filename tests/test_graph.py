@@ -1,6 +1,7 @@
 """The actor-learner graph in real processes over real DDS with real PyBullet (oracle FrankaReach, small):
 it trains (versions increase, metrics and evaluation written), every action answers the step it was computed
-for, and a SIGKILLed sim node is restarted by the supervisor while the learner carries on."""
+for, a SIGKILLed sim node is restarted by the supervisor while the learner carries on, and a SIGKILLed learner
+resumes from its newest checkpoint."""
 import json
 import os
 import signal
@@ -105,7 +106,7 @@ def test_oracle_graph_trains_with_exact_pairing(tmp_path):
     assert learner["counters/chunks_accepted"] == 10 and "counters/chunks_dropped_lag" not in learner
 
 
-def test_killed_sim_node_is_restarted_and_learning_goes_on(tmp_path):
+def test_killed_sim_node_and_learner_are_restarted_and_learning_goes_on(tmp_path):
     run_dir = tmp_path / "run"
     supervisor = start(small_graph(tmp_path, total_steps=100_000), run_dir)
     try:
@@ -121,9 +122,20 @@ def test_killed_sim_node_is_restarted_and_learning_goes_on(tmp_path):
         assert wait_for(lambda: diagnostics(run_dir, "sim0_sim").get("counters/actions_applied", 0) > 20
                         and (run_dir / "metrics" / "diagnostics" / "sim0_sim.json").stat().st_mtime > restarted_at,
                         30)
+        # A SIGKILLed learner restarts from its newest checkpoint; its versions jump past those it may have
+        # published since, so the actors accept them and training goes on.
+        learner = next(e["pid"] for e in events(run_dir) if e["event"] == "start" and e["process"] == "learner")
+        os.kill(learner, signal.SIGKILL)
+        checkpointed = max(int(p.stem.split("_")[1]) for p in (run_dir / "checkpoints").glob("iter_*.json"))
+        assert wait_for(lambda: sum(e["event"] == "start" and e["process"] == "learner"
+                                    for e in events(run_dir)) == 2, 30), "the learner was not restarted"
+
+        def resumed():  # rows of the new learner: its versions start past checkpoint + checkpoint_every (2)
+            return [r for r in rows(run_dir) if r["version"] > checkpointed + 2]
+        assert wait_for(lambda: len(resumed()) >= 2, 90), "no updates after the learner restart"
+        assert resumed()[0]["iteration"] == checkpointed + 1 and resumed()[0]["version"] == checkpointed + 3
     finally:
         supervisor.send_signal(signal.SIGINT)
         output = finish(supervisor, timeout=60)
     assert supervisor.returncode == 0, output
     assert not any(e["event"] == "give_up" for e in events(run_dir))
-    assert sum(e["event"] == "start" and e["process"] == "learner" for e in events(run_dir)) == 1
