@@ -9,7 +9,8 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="$(cd "${1:-${PRECONTROL_VENV:-$root/.venv}}" && pwd)"
 py="$venv/bin/python"
 pkg="$root/msgs_py/precontrol_interfaces"
-build="$root/build/precontrol_interfaces"
+# One build tree per venv: the install manifest in it lists what this venv got (deploy/pack_interfaces_wheel.py).
+build="$root/build/precontrol_interfaces-$(echo "$venv" | sha256sum | cut -c1-8)"
 
 # Several checkouts' scripts may share one venv: one build at a time, and the check below runs after waiting.
 mkdir -p "$root/build"
