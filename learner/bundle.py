@@ -251,9 +251,14 @@ class ActionSemantics:
     dt: float
     """The control period the policy was trained at (seconds)."""
 
-    def delta(self, action: np.ndarray) -> np.ndarray:
-        """action (J,) -> target change (J,) in radians (metres for prismatic joints), before any safety limit."""
-        return self.speed_scale * self.dt * self.action_scale * np.clip(action, -1.0, 1.0)
+    def delta(self, action: np.ndarray, period: float | None = None) -> np.ndarray:
+        """action (J,) -> target change (J,) in radians (metres for prismatic joints), before any safety limit.
+
+        In simulation each dt-long step moves the target by speed_scale * action_scale * a * dt: a target velocity
+        held for one step. `period` (default dt) is the real command period, so that a node commanding at another
+        rate keeps that velocity meaning rather than the per-step one."""
+        period = self.dt if period is None else period
+        return self.speed_scale * period * self.action_scale * np.clip(action, -1.0, 1.0)
 
 
 def center_square(image: np.ndarray) -> np.ndarray:

@@ -56,7 +56,8 @@ class PolicyNodeConfig:
     command_joints: list[str] = field(default_factory=list)
     """The controller's joints, in its order; each must be a bundle joint. Empty: the bundle's joints."""
     rate_hz: float = 0.0
-    """Command rate (a fixed-rate timer: never faster); 0: the bundle's control rate, 1/dt (60 Hz for PixMC)."""
+    """Command rate (a fixed-rate timer: never faster); 0: the bundle's control rate, 1/dt (60 Hz for PixMC).
+    At another rate an action keeps its meaning as a target velocity (delta = speed x action x period)."""
     dry_run: bool = False
     """Publish only to shadow_topic, never to command_topic (no command publisher is created)."""
     shadow_topic: str = "~/dry_run_commands"
@@ -302,7 +303,7 @@ class PolicyNode(PrecontrolNode):
         started = time.perf_counter()
         action = self.bundle.act(self.current.embedding, self.position, self.velocity)
         self.act_ms.append(1e3 * (time.perf_counter() - started))
-        return previous + self.bundle.action.delta(action)[self.command_index]
+        return previous + self.bundle.action.delta(action, 1.0 / self.rate_hz)[self.command_index]
 
     def on_tick_guarded(self) -> None:
         try:

@@ -30,10 +30,10 @@ def start(argv: list[str], log_path: Path) -> subprocess.Popen:
     return subprocess.Popen(argv, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
 
 
-def start_policy_node(bundle: Path, log_path: Path, *params: str) -> subprocess.Popen:
+def start_policy_node(bundle: Path, log_path: Path, *params: str, remaps: tuple[str, ...] = ()) -> subprocess.Popen:
     args = [f"bundle:={bundle}", *params]
     return start([sys.executable, "-m", "nodes.policy_node", "--ros-args",
-                  *[a for p in args for a in ("-p", p)]], log_path)
+                  *[a for p in args for a in ("-p", p)], *[a for r in remaps for a in ("-r", r)]], log_path)
 
 
 def start_standin(log_path: Path, *params: str) -> subprocess.Popen:
@@ -68,6 +68,20 @@ class Probe:
         self.node.create_subscription(JointState, "/joint_states", self._on_joints, qos_profile_sensor_data)
         self.node.create_subscription(String, status_topic, self._on_status, QoSProfile(depth=100))
         self.estop = self.node.create_publisher(Bool, "/estop", QoSProfile(depth=10))
+
+    def record(self, msg_type, topic: str, qos=None) -> list:
+        """Every message that arrives on `topic` from now on, as (monotonic receive time, message)."""
+        received: list = []
+        self.node.create_subscription(msg_type, topic, lambda msg: received.append((time.monotonic(), msg)),
+                                      qos or QoSProfile(depth=100))
+        return received
+
+    def spin_publishing(self, seconds: float, period: float, publish) -> None:
+        """Spin for `seconds`, calling publish() every `period` seconds."""
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            publish()
+            self.spin_for(period)
 
     def _on_command(self, msg) -> None:
         data = msg.points[0].positions if hasattr(msg, "points") else msg.data
