@@ -72,7 +72,7 @@ class ActorNode(PrecontrolNode):
         if c.obs_kind not in ("pixels", "oracle"):
             raise ValueError(f"obs_kind must be 'pixels' or 'oracle', got {c.obs_kind!r}")
         torch.set_num_threads(c.torch_threads)
-        self.generator = torch.manual_seed(c.seed)
+        torch.manual_seed(c.seed)  # action sampling draws from torch's global generator
         self.key = load_weights_key()
         self.diagnostics = Diagnostics(self, c.actor_id)
         self.policy: ActorCritic | None = None
@@ -80,7 +80,7 @@ class ActorNode(PrecontrolNode):
         self.version = -1
         self.pending_weights = None
         self.chunks_this_version = 0
-        self.chunk: ChunkAssembler | None = None
+        self.chunk: ChunkAssembler | None = None   # sized on the first step the policy acts on
         self.step = None                # the EnvStep waiting to be acted on: (key, arrays, msg header)
         self.embeddings = {}            # key -> (N, D) embeddings waiting for their EnvStep
         self.last_key = None            # (incarnation, sequence) of the step last acted on
@@ -120,9 +120,7 @@ class ActorNode(PrecontrolNode):
         weights, self.pending_weights = self.pending_weights, None
         if self.policy is None or self.policy.spec != weights.spec:
             self.policy = ActorCritic(weights.spec).eval()
-            shapes = weights.spec.obs_shapes
-            self.chunk = ChunkAssembler(self.config.horizon, 0, {}, 1)  # sized on the first step
-            self.obs_dims = {key: shape[0] for key, shape in shapes.items()}
+            self.chunk = None
         self.policy.load_state_dict(weights.state_dict)  # strict: a missing or extra tensor raises
         self.policy_config, self.version = weights.config, weights.version
         self.chunks_this_version = 0
@@ -158,7 +156,7 @@ class ActorNode(PrecontrolNode):
             self.diagnostics.count("stale_frames")
         self.try_act()
 
-    def observation(self, step) -> dict[str, np.ndarray] | None:
+    def observation(self) -> dict[str, np.ndarray] | None:
         """The policy observation of the waiting step, or None while its embedding has not arrived."""
         key, arrays = self.step
         if self.config.obs_kind == "oracle":
@@ -175,7 +173,7 @@ class ActorNode(PrecontrolNode):
     def try_act(self) -> None:
         if self.step is None or self.policy is None:
             return
-        obs = self.observation(self.step)
+        obs = self.observation()
         if obs is None:
             return
         key, arrays = self.step
@@ -201,8 +199,9 @@ class ActorNode(PrecontrolNode):
     def record_outcome(self, key, arrays, obs) -> None:
         """Book the step that just arrived as the outcome of the previous action; send the chunk once full."""
         chunk = self.chunk
-        if chunk.num_envs != arrays.num_envs:  # first step (or the sim changed size): size the buffers
-            self.chunk = chunk = ChunkAssembler(self.config.horizon, arrays.num_envs, self.obs_dims,
+        if chunk is None or chunk.num_envs != arrays.num_envs:  # first step, a new policy shape or sim size
+            obs_dims = {key: shape[0] for key, shape in self.policy.spec.obs_shapes.items()}
+            self.chunk = chunk = ChunkAssembler(self.config.horizon, arrays.num_envs, obs_dims,
                                                 self.policy.spec.action_dim)
         if not chunk.awaiting_outcome:
             return
