@@ -4,6 +4,7 @@ Messages go out as their recorded CDR bytes at log-time spacing divided by `rate
 (and /clock): start paused with `start_paused`, then resume with the `~/resume` service (std_srvs/Trigger;
 also `~/pause` and `~/toggle_paused`) or SIGUSR1, which toggles.
 """
+import itertools
 import signal
 import sys
 import threading
@@ -12,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock
@@ -109,6 +110,8 @@ class Player(Node):
         self.start_ns = first + int(config.start_offset_s * 1e9)
         self.end_ns = self.start_ns + int(config.duration_s * 1e9) if config.duration_s > 0 else self.last_ns + 1
         self.clock = BagClock(self.start_ns, config.rate, config.start_paused)
+        # Set on pause/resume, so that the waiting playback loop reacts at once rather than after its nap.
+        self._wake = threading.Event()
         self.published = 0
         for verb, paused in (("pause", True), ("resume", False), ("toggle_paused", None)):
             self.create_service(Trigger, f"~/{verb}", lambda req, res, p=paused: self._pause_service(p, res))
@@ -120,6 +123,7 @@ class Player(Node):
 
     def set_paused(self, paused: bool):
         self.clock.set_paused(paused)
+        self._wake.set()
         self.get_logger().info("paused" if paused else "playing")
 
     def _publish_clock(self):
@@ -128,9 +132,10 @@ class Player(Node):
         msg.clock.sec, msg.clock.nanosec = t // 10**9, t % 10**9
         self.clock_publisher.publish(msg)
 
-    def _wait_until(self, bag_ns: int):
-        """Sleep until bag time reaches bag_ns, publishing /clock and progress on the way."""
-        while True:
+    def _wait_until(self, bag_ns: int) -> bool:
+        """Sleep until bag time reaches bag_ns, publishing /clock and progress on the way; False if rclpy was
+        shut down meanwhile (SIGTERM)."""
+        while rclpy.ok():
             wait = self.clock.wall_seconds_until(bag_ns) if not self.clock.paused else 0.05
             if self.clock_publisher is not None:
                 now = time.monotonic()
@@ -141,8 +146,10 @@ class Player(Node):
             if self.config.progress_period_s and time.monotonic() >= self._next_progress:
                 self._progress()
             if not self.clock.paused and self.clock.now() >= bag_ns:
-                return
-            time.sleep(min(wait, 0.05))
+                return True
+            self._wake.wait(min(wait, 0.05))
+            self._wake.clear()
+        return False
 
     def _progress(self):
         done = (self.clock.now() - self.start_ns) / 1e9
@@ -158,13 +165,27 @@ class Player(Node):
         if self.config.delay_s > 0:
             time.sleep(self.config.delay_s)
         while True:
+            messages = self.reader.messages(list(self.publishers_by_topic), self.start_ns, self.end_ns)
+            # The first message is read before the clock starts: opening the file and its first chunk takes
+            # time that would otherwise make the first messages late.
+            first = next(messages, None)
+            if first is None:
+                return self.published
             self.clock.restart(self.start_ns)
-            for m in self.reader.messages(list(self.publishers_by_topic), self.start_ns, self.end_ns):
-                self._wait_until(m.log_time)
+            for m in itertools.chain([first], messages):
+                if not self._wait_until(m.log_time):
+                    return self.published
                 self.publishers_by_topic[m.topic].publish(m.data)
                 self.published += 1
             if not self.config.loop or not rclpy.ok():
                 return self.published
+
+
+def _serve(executor: SingleThreadedExecutor):
+    try:
+        executor.spin()
+    except ExternalShutdownException:  # SIGINT/SIGTERM: the playback loop sees it too and ends
+        pass
 
 
 def play(bag_path: str | Path, config: PlayConfig = PlayConfig()) -> int:
@@ -175,7 +196,7 @@ def play(bag_path: str | Path, config: PlayConfig = PlayConfig()) -> int:
     executor = SingleThreadedExecutor()
     executor.add_node(player)
     # Services (pause/resume) are served beside the playback loop, which keeps the main thread for timing.
-    spinner = threading.Thread(target=executor.spin)
+    spinner = threading.Thread(target=_serve, args=(executor,))
     spinner.start()
     signal.signal(signal.SIGUSR1, lambda *_: player.set_paused(not player.clock.paused))
     try:

@@ -80,14 +80,17 @@ def adapted_qos(offered: list[QoSProfile], depth: int) -> QoSProfile:
 class TopicRecording:
     """One recorded topic: its subscription, the QoS it was made with, and recent message ids for de-dup."""
 
-    def __init__(self, name: str, type_name: str):
-        self.name, self.type = name, type_name
+    def __init__(self, name: str, type_name: str, msg_type):
+        self.name, self.type, self.msg_type = name, type_name, msg_type
         self.subscription = None
         self.qos = None
+        self.registered = False
+        """Whether the bag has the topic yet (done at its first message, when its publishers are known)."""
         self.recent = collections.deque(maxlen=1000)
         self.recent_set = set()
 
     def seen(self, key) -> bool:
+        """Whether a message id came in before (among the last 1000); remembers it."""
         if key in self.recent_set:
             return True
         if len(self.recent) == self.recent.maxlen:
@@ -133,8 +136,7 @@ class RecorderNode(PrecontrolNode):
                     self.get_logger().warning(f"cannot record {name} ({type_name}): {e}")
                     self.unrecordable.add(name)
                 return
-            rec = self.recordings[name] = TopicRecording(name, type_name)
-            rec.msg_type = msg_type
+            rec = self.recordings[name] = TopicRecording(name, type_name, msg_type)
         elif rec.subscription is not None:
             self.destroy_subscription(rec.subscription)
             self.get_logger().info(f"re-subscribed {name} as {profile.reliability.name.lower()}, "
@@ -144,7 +146,7 @@ class RecorderNode(PrecontrolNode):
             rec.msg_type, name, lambda data, info, rec=rec: self.on_message(rec, data, info), profile, raw=True)
 
     def poll_graph(self):
-        for name, types in self.get_topic_names_and_types():
+        for name, _ in self.get_topic_names_and_types():
             if name in self.unrecordable or name in self.config.exclude:
                 continue
             listed = name in self.recordings or name in self._wanted_untyped
@@ -164,13 +166,14 @@ class RecorderNode(PrecontrolNode):
         type_hash = str(publishers[0].topic_type_hash) if publishers else ""
         offered = qos.dump([qos.profile_to_dict(p.qos_profile) for p in publishers])
         self.writer.add_topic(Topic(rec.name, rec.type, offered, type_hash))
+        rec.registered = True
 
     def on_message(self, rec: TopicRecording, data: bytes, info: dict):
         send = info.get("source_timestamp") or 0
-        if rec.seen((send, info.get("publication_sequence_number"))):
+        if send and rec.seen((send, info.get("publication_sequence_number"))):
             return
         receive = info.get("received_timestamp") or time.time_ns()
-        if rec.name not in self.writer.topics:
+        if not rec.registered:
             try:
                 self._register(rec)
             except FileNotFoundError as e:
