@@ -83,6 +83,19 @@ def run_environment(config: RunConfig, run_dir: Path, domain_id: int) -> dict[st
     return env
 
 
+def has_exited(popen: subprocess.Popen) -> bool:
+    """Whether the process has exited; if so, first kill what it left in its process group (the workers of
+    a crashed node), then reap it. Before the reaping its pid cannot be reused, so the group is still its own."""
+    if os.waitid(os.P_PID, popen.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is None:
+        return False
+    try:
+        os.killpg(popen.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    popen.wait()
+    return True
+
+
 class Supervisor:
     def __init__(self, processes: dict[str, list[str]], run_dir: Path, env: dict[str, str],
                  restart: RestartPolicy, stop_timeout_s: float, finish_with: list[str] = (), echo: list[str] = ()):
@@ -147,7 +160,7 @@ class Supervisor:
         while not self.stop_requested and healthy:
             now = time.monotonic()
             for process in self.processes:
-                if process.popen is not None and process.popen.poll() is not None:
+                if process.popen is not None and has_exited(process.popen):
                     healthy = self.on_exit(process, process.popen.returncode) and healthy
                 elif process.restart_at is not None and now >= process.restart_at:
                     self.start(process)

@@ -207,3 +207,17 @@ def test_example_config_loads_and_lists_the_graph():
     oracle = run_processes(dataclasses.replace(config, obs_kind="oracle", recorder=False))
     assert sorted(oracle) == ["actor0", "actor1", "learner", "sim0", "sim1"]
     assert "image_size:=0" in oracle["sim0"]
+
+
+def test_a_crashed_process_takes_its_workers_along(tmp_path):
+    spawner = ["{python}", "-c", "import subprocess, sys; worker = subprocess.Popen([sys.executable, '-c', "
+               "'import time; time.sleep(120)']); print('worker', worker.pid, flush=True); sys.exit(1)"]
+    config = write_config(tmp_path, processes={"spawner": spawner}, restart={"max_restarts": 0})
+    run_dir = tmp_path / "run"
+    supervisor = start_supervisor(config, run_dir)
+    output = finish(supervisor, timeout=30)
+    assert supervisor.returncode == 1, output
+    line = next(line for line in (run_dir / "logs" / "spawner.log").read_text().splitlines()
+                if line.startswith("worker"))
+    worker_pid = int(line.split()[1])
+    assert wait_for(lambda: not alive(worker_pid), timeout=5), "the crashed process's worker still runs"
