@@ -195,22 +195,25 @@ class Supervisor:
         self.stop_requested = True
 
     def stop_all(self, reason: str) -> None:
-        running = [p for p in self.processes if p.popen is not None and p.popen.poll() is None]
-        self.event("stop", reason=reason, running=[p.name for p in running])
+        def running(process: Process) -> bool:
+            return process.popen is not None and process.popen.returncode is None and not has_exited(process.popen)
+
+        stopping = [p for p in self.processes if running(p)]
+        self.event("stop", reason=reason, running=[p.name for p in stopping])
         for sig, timeout_s in ((signal.SIGINT, self.stop_timeout_s), (signal.SIGTERM, self.stop_timeout_s),
                                (signal.SIGKILL, self.stop_timeout_s)):
-            for process in running:
+            for process in stopping:
                 try:
                     os.killpg(process.popen.pid, sig)
                 except ProcessLookupError:
                     pass
             deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline and any(p.popen.poll() is None for p in running):
+            while time.monotonic() < deadline and any([running(p) for p in stopping]):
                 time.sleep(POLL_S)
-            for process in [p for p in running if p.popen.poll() is not None]:
+            for process in [p for p in stopping if not running(p)]:
                 self.event("stopped", process, signal=sig.name, returncode=process.popen.returncode)
-            running = [p for p in running if p.popen.poll() is None]
-            if not running:
+            stopping = [p for p in stopping if running(p)]
+            if not stopping:
                 return
 
 
