@@ -1,8 +1,9 @@
 """The actor-learner graph's shared names: topics and the QoS each kind of topic uses.
 
-Topic scheme (DESIGN.md, "nodes/"): the sim, encoder and actor that serve one sim node run in that sim
-node's namespace (`sim_namespace(k)` = /sim<k>, set with `--ros-args -r __ns:=/sim<k>`) and use the relative
-names below, so any number of sim nodes coexist without code changes; per-env topics add `env<i>/`.
+Topic scheme (DESIGN.md, "nodes/"): a sim node and its actor run in the sim node's namespace
+(`sim_namespace(k)` = /sim<k>, set with `--ros-args -r __ns:=/sim<k>`) and use the relative names below, so
+any number of sim nodes coexist without code changes (a node serving several sim nodes, as the encoder does,
+resolves them under each namespace); per-env topics add `env<i>/`.
 Graph-wide topics are absolute, under /precontrol.
 """
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
