@@ -199,30 +199,38 @@ class PickController(Controller):
 
 class CabinetController(Controller):
     """hover in front of the handle -> advance -> close -> pull."""
-    # Fingers straddle the horizontal handle: hand pointing at the cabinet (-x), opening vertical.
-    ORIENTATION = frame_quaternion(np.array([-1.0, 0, 0]), np.array([0, 0, 1.0]))
+    # Fingers straddle the horizontal handle: hand pointing at the cabinet (-x), closing vertically. The Kuka
+    # comes from 45 degrees above: level, its wrist would sit so close to the shoulder that the elbow and
+    # wrist joints reach their limits before the drawer is open.
+    APPROACH_PITCH = {"Franka": 0.0, "Kuka": np.pi / 4}
 
     def first_phase(self):
+        pitch = self.APPROACH_PITCH[self.robot.spec.name]
+        approach = np.array([-np.cos(pitch), 0.0, -np.sin(pitch)])
+        self.orientation = frame_quaternion(approach, np.array([-np.sin(pitch), 0.0, np.cos(pitch)]))
+        self.approach = approach
+        # The Kuka's hooked fingers hold the bar whatever the wrist does: a free orientation lets it pull further.
+        self.pull_orientation = None if self.robot.spec.name == "Kuka" else self.orientation
         return "hover"
 
     def phase_action(self):
         handle = self.task.handle()
         if self.phase == "hover":
-            action, d = self.move(handle + [PRE_GRASP_DISTANCE, 0, 0], self.ORIENTATION, hand_open=True)
+            action, d = self.move(handle - PRE_GRASP_DISTANCE * self.approach, self.orientation, hand_open=True)
             if d < POSITION_TOLERANCE:
                 self.goto("advance")
         elif self.phase == "advance":
             # Aim a little past the bar's centre so that the finger pads cover all of it.
-            action, d = self.move(handle - [GRASP_OVERSHOOT, 0, 0], self.ORIENTATION, hand_open=True)
+            action, d = self.move(handle + GRASP_OVERSHOOT * self.approach, self.orientation, hand_open=True)
             if d < POSITION_TOLERANCE:
                 self.goto("close")
         elif self.phase == "close":
-            action, _ = self.move(handle - [GRASP_OVERSHOOT, 0, 0], self.ORIENTATION, hand_open=False)
+            action, _ = self.move(handle + GRASP_OVERSHOOT * self.approach, self.orientation, hand_open=False)
             if self.phase_steps >= CLOSE_STEPS:
                 self.goto("pull")
         else:
             target = handle + [min(0.05, self.task.travel + 0.02 - self.task.opening()), 0, 0]
-            action, _ = self.move(target, self.ORIENTATION, hand_open=False)
+            action, _ = self.move(target, self.pull_orientation, hand_open=False)
             if np.linalg.norm(self.hand() - handle) > LOST_GRIP_DISTANCE:
                 self.goto("hover")  # the handle slipped out of the hand: grasp again
         return action
