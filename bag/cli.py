@@ -35,9 +35,9 @@ def main(argv=None) -> int:
     p.add_argument("--clock", type=float, default=0.0, metavar="HZ", help="publish /clock at HZ (0: no /clock)")
     p.add_argument("-d", "--delay", type=float, default=0.0, help="seconds to wait before the first message")
 
-    p = sub.add_parser("recover", help="rewrite a file cut short (SIGKILL) as a whole file with a summary")
-    p.add_argument("input")
-    p.add_argument("output")
+    p = sub.add_parser("recover", help="rewrite a file (or bag directory) cut short by SIGKILL as whole, with summary")
+    p.add_argument("input", help=".mcap file or bag directory")
+    p.add_argument("output", help="new .mcap file, or new bag directory when the input is one")
 
     p = sub.add_parser("export-frames", help="write frames of an image topic as PNG files")
     p.add_argument("bag")
@@ -59,8 +59,8 @@ def main(argv=None) -> int:
                                       clock_hz=args.clock, delay_s=args.delay))
         print(f"published {n} messages", file=sys.stderr)
     elif args.command == "recover":
-        from bag.recover import recover
-        n = recover(args.input, args.output)
+        from bag.recover import recover, recover_bag
+        n = (recover_bag if Path(args.input).is_dir() else recover)(args.input, args.output)
         print(f"{args.output}: {n} messages", file=sys.stderr)
     elif args.command == "export-frames":
         from bag.datasets import export_frames

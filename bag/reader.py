@@ -36,20 +36,21 @@ class RecordedMessage:
 
 
 def bag_files(path: str | Path) -> list[Path]:
-    """The MCAP files of a bag: a .mcap path itself, or a directory's files in metadata.yaml (or index) order."""
+    """The MCAP files of a bag: a .mcap path itself, or a directory's files: those metadata.yaml lists, in its
+    order, then any others (a recorder killed after a split) by their _<index>."""
     path = Path(path)
     if path.is_file():
         return [path]
+    listed = []
     meta = path / "metadata.yaml"
     if meta.is_file():
         info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
-        listed = [path / p for p in info.get("relative_file_paths", [])]
-        if listed and all(p.is_file() for p in listed):
-            return listed
+        listed = [path / p for p in info.get("relative_file_paths", []) if (path / p).is_file()]
+
     def index(p: Path):
         tail = p.stem.rsplit("_", 1)[-1]
         return (0, int(tail), p.name) if tail.isdigit() else (1, 0, p.name)
-    files = sorted(path.glob("*.mcap"), key=index)
+    files = listed + sorted((p for p in path.glob("*.mcap") if p not in listed), key=index)
     if not files:
         raise FileNotFoundError(f"no .mcap files in {path}")
     return files

@@ -1,14 +1,15 @@
-"""Rewrite an MCAP file that lacks its end (a recorder killed with SIGKILL) as a whole file with a summary.
+"""Rewrite what a killed recorder (SIGKILL) left as whole files with summaries.
 
 Everything up to the last complete chunk is kept: schemas, channels with their QoS metadata, and messages
-with their original times.
+with their original times. A single file becomes a single file; a bag directory (its metadata.yaml missing or
+stale) becomes a new bag directory with one file and a fresh metadata.yaml.
 """
 from pathlib import Path
 
 from mcap.records import Channel, Message, Schema
 
-from bag.reader import scan_records
-from bag.writer import McapFile, Topic, WriterConfig
+from bag.reader import BagReader, scan_records
+from bag.writer import BagWriter, McapFile, Topic, WriterConfig
 
 
 def recover(src: str | Path, dst: str | Path, config: WriterConfig = WriterConfig()) -> int:
@@ -34,3 +35,15 @@ def recover(src: str | Path, dst: str | Path, config: WriterConfig = WriterConfi
             out.write(channel.topic, record.data, record.log_time, record.publish_time)
     out.close()
     return out.stats.message_count
+
+
+def recover_bag(src: str | Path, dst: str | Path, config: WriterConfig = WriterConfig()) -> int:
+    """Copy every readable message of a bag directory into a new bag directory dst; returns the count."""
+    reader = BagReader(src)
+    texts = reader.schema_texts()
+    with BagWriter(dst, config, schema_text=lambda type_name: texts[type_name]) as out:
+        for topic in reader.topics.values():
+            out.add_topic(topic)
+        for m in reader.messages():
+            out.write(m.topic, m.data, m.log_time, m.publish_time)
+        return out.message_count()

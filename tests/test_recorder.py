@@ -200,10 +200,10 @@ def test_resubscribing_to_a_latched_topic_records_its_history_once(tmp_path):
     assert "re-subscribed /latched" in (tmp_path / "recorder.log").read_text()
 
 
-def test_sigkill_leaves_a_readable_file_and_recover_makes_it_whole(tmp_path):
+def test_sigkill_leaves_readable_files_and_recover_makes_them_whole(tmp_path):
     bag_dir = tmp_path / "bag"
-    # Small chunks so that a short run closes several before the kill.
-    recorder = start_recorder(bag_dir, tmp_path, chunk_size=4096)
+    # Small chunks and files, so that a short run closes several of each before the kill.
+    recorder = start_recorder(bag_dir, tmp_path, chunk_size=4096, max_file_bytes=8000)
     pub = publish(tmp_path, count=200, rate=100.0)
     while pub.stdout.readline().strip() != "publishing":
         assert pub.poll() is None
@@ -211,18 +211,24 @@ def test_sigkill_leaves_a_readable_file_and_recover_makes_it_whole(tmp_path):
     recorder.kill()
     recorder.wait(timeout=10)
     pub.communicate(timeout=60)
-    killed = bag_dir / "bag_0.mcap"
-    partial = BagReader(killed)
-    assert not partial.files[0].complete
+    partial = BagReader(bag_dir)
+    assert len(partial.files) >= 2
+    assert all(f.complete for f in partial.files[:-1]) and not partial.files[-1].complete
     kept = list(partial.messages())
     assert len(kept) > 50, "chunks closed before the kill must be on disk"
     assert len([m for m in kept if m.topic == "/joint_states"]) < 200
-    whole = tmp_path / "recovered.mcap"
-    assert recover(killed, whole) == len(kept)
-    with open(whole, "rb") as f:
-        summary = make_reader(f).get_summary()
-    assert summary is not None and summary.statistics.message_count == len(kept)
+    # The cut-short last file on its own, and the whole directory.
+    last = partial.files[-1].path
+    in_last = len(list(BagReader(last).messages()))
+    assert in_last > 0 and recover(last, tmp_path / "last.mcap") == in_last
+    with open(tmp_path / "last.mcap", "rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count == in_last
+    whole = tmp_path / "recovered"
+    result = subprocess.run([sys.executable, "-m", "bag.cli", "recover", str(bag_dir), str(whole)], cwd=ROOT,
+                            env=ros_env(tmp_path), capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
     msgs = rosbags_messages(whole)
+    assert sum(len(v) for v in msgs.values()) == len(kept)
     count = len(msgs["/camera/image"])
     assert count > 0 and count == len({t for _, t in msgs["/camera/image"]})
     check_stream_values(msgs, count)
