@@ -52,6 +52,8 @@ def main(argv=None) -> int:
         from bag.info import bag_info, format_info
         print(format_info(bag_info(args.bag)))
     elif args.command == "play":
+        if args.rate <= 0:
+            parser.error("--rate must be positive")
         from bag.play import PlayConfig, play
         n = play(args.bag, PlayConfig(rate=args.rate, loop=args.loop, topics=args.topics, exclude=args.exclude,
                                       remap=_remaps(args.remap), start_offset_s=args.start_offset,

@@ -92,6 +92,8 @@ def profile_for(offered_qos_profiles: str) -> QoSProfile:
 class Player(Node):
     def __init__(self, bag_path: str | Path, config: PlayConfig = PlayConfig()):
         super().__init__("player")
+        if config.rate <= 0:
+            raise ValueError(f"rate must be positive, got {config.rate}")
         self.config = config
         self.reader = BagReader(bag_path)
         self.publishers_by_topic = {}

@@ -114,7 +114,7 @@ class RecorderNode(PrecontrolNode):
         self._started = time.monotonic()
         self._wanted_untyped = set()
         for entry in c.topics:
-            name, _, type_name = entry.partition(":")
+            name, _, type_name = (part.strip() for part in entry.partition(":"))
             if type_name:
                 self._subscribe(name, type_name, QoSProfile(depth=c.depth))
             else:
