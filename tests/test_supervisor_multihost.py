@@ -2,9 +2,10 @@
 (`--only`, static_peers = B), a listener on machine B hears it only through ROS_STATIC_PEERS. Needs
 permission to create network namespaces (root or CAP_NET_ADMIN); skipped otherwise.
 
-Both namespaces share this host's /dev/shm, so Fast DDS may carry the data over shared memory once discovery
-(which here can only cross the veth) has matched the endpoints: the test proves discovery and configuration,
-not UDP data throughput.
+Both namespaces share this host's /dev/shm, which Fast DDS could use for data once discovery (which can only
+cross the veth) has matched the endpoints. The UDP-only test takes shared memory away with a Fast DDS XML
+profile and counts B's received datagrams, so the data certainly crosses the veth. (Measured with the default
+transports too: 297 messages, 337 datagrams: Fast DDS does not use shared memory across network namespaces.)
 """
 import json
 import os
@@ -16,11 +17,28 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-LISTEN = ("import json, sys; sys.path[:0] = ['tests', '.']; from listener import Listener\n"
+# Listens until the first message, then `linger` seconds more; prints the last message and the count.
+LISTEN = ("import json, sys, time; sys.path[:0] = ['tests', '.']; from listener import Listener\n"
+          "timeout, linger = float(sys.argv[1]), float(sys.argv[2])\n"
           "with Listener('remote_listener') as listener:\n"
           "    listener.listen('/remote/count')\n"
-          "    heard = listener.spin_until(lambda: listener.messages['/remote/count'], timeout=float(sys.argv[1]))\n"
-          "    print(json.dumps(listener.messages['/remote/count'][-1] if heard else None))\n")
+          "    heard = listener.messages['/remote/count']\n"
+          "    if listener.spin_until(lambda: heard, timeout=timeout):\n"
+          "        listener.spin_until(lambda: False, timeout=linger)\n"
+          "    print(json.dumps({'last': heard[-1], 'count': len(heard)} if heard else None))\n")
+UDP_ONLY_PROFILE = """<?xml version="1.0" encoding="UTF-8"?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor><transport_id>udp_only</transport_id><type>UDPv4</type></transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="udp_only_participant" is_default_profile="true">
+    <rtps>
+      <userTransports><transport_id>udp_only</transport_id></userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
+"""
 
 
 def ip(*args: str) -> subprocess.CompletedProcess:
@@ -54,32 +72,42 @@ def two_hosts():
         ip("netns", "del", host_b)
 
 
-def listen_in(host: str, static_peers: str | None, timeout: float) -> dict | None:
-    env = {k: v for k, v in os.environ.items() if k != "ROS_STATIC_PEERS"}
+def listen_in(host: str, static_peers: str | None, timeout: float, linger: float = 0.0,
+              env: dict[str, str] | None = None) -> dict | None:
+    env = {k: v for k, v in (env or os.environ).items() if k != "ROS_STATIC_PEERS"}
     if static_peers:
         env["ROS_STATIC_PEERS"] = static_peers
-    out = subprocess.run(["ip", "netns", "exec", host, sys.executable, "-c", LISTEN, str(timeout)], cwd=REPO,
-                         env=env, capture_output=True, text=True, timeout=timeout + 30)
+    out = subprocess.run(["ip", "netns", "exec", host, sys.executable, "-c", LISTEN, str(timeout), str(linger)],
+                         cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout + linger + 30)
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def supervise_in(host: str, tmp_path: Path, name: str, static_peers: list[str]) -> subprocess.Popen:
+def supervise_in(host: str, tmp_path: Path, name: str, static_peers: list[str], period: float = 0.05,
+                 env: dict[str, str] | None = None) -> subprocess.Popen:
     config = tmp_path / f"{name}.json"
     config.write_text(json.dumps({
         "graph": False, "domain_id": int(os.environ["ROS_DOMAIN_ID"]), "static_peers": static_peers,
         "processes": {"talker": ["{python}", "tests/talker_node.py", "--ros-args", "-r", "__ns:=/remote",
-                                 "-p", f"label:={name}"],
+                                 "-p", f"label:={name}", "-p", f"period:={period}"],
                       "other": ["{python}", "-c", "import sys; sys.exit(7)"]}}))
     return subprocess.Popen(["ip", "netns", "exec", host, sys.executable, "-m", "deploy.supervisor", "--config",
                              str(config), "--run-dir", str(tmp_path / name), "--only", "talker"],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
 def stop(supervisor: subprocess.Popen) -> None:
     supervisor.send_signal(2)
     output, _ = supervisor.communicate(timeout=20)
     assert supervisor.returncode == 0, output
+
+
+def udp_datagrams_received(host: str) -> int:
+    """InDatagrams of the namespace's UDP counters (/proc/net/snmp is per network namespace)."""
+    lines = subprocess.run(["ip", "netns", "exec", host, "cat", "/proc/net/snmp"], capture_output=True,
+                           text=True, check=True).stdout.splitlines()
+    header, values = [line.split() for line in lines if line.startswith("Udp:")]
+    return int(values[header.index("InDatagrams")])
 
 
 def test_one_role_per_machine_over_static_peers(two_hosts, tmp_path):
@@ -94,10 +122,27 @@ def test_one_role_per_machine_over_static_peers(two_hosts, tmp_path):
     try:
         heard = listen_in(host_b, address_a, timeout=30)
         assert heard is not None, "nothing heard from the other namespace over ROS_STATIC_PEERS"
-        assert heard["label"] == "peered"
+        assert heard["last"]["label"] == "peered"
         # Fast DDS answers a peer that announced itself, so one side listing the other is enough.
         assert listen_in(host_b, None, timeout=30) is not None, "one-sided static peers did not connect"
     finally:
         stop(peered)
     events = [json.loads(line) for line in (tmp_path / "peered" / "events.jsonl").read_text().splitlines()]
     assert [e["process"] for e in events if e["event"] == "start"] == ["talker"]
+
+
+def test_data_crosses_the_link_over_udp_without_shared_memory(two_hosts, tmp_path):
+    (host_a, address_a), (host_b, address_b) = two_hosts
+    profile = tmp_path / "udp_only.xml"
+    profile.write_text(UDP_ONLY_PROFILE)
+    env = dict(os.environ, FASTRTPS_DEFAULT_PROFILES_FILE=str(profile))
+    talker = supervise_in(host_a, tmp_path, "udp", static_peers=[address_b], period=0.01, env=env)
+    try:
+        before = udp_datagrams_received(host_b)
+        heard = listen_in(host_b, address_a, timeout=30, linger=3.0, env=env)
+        received = udp_datagrams_received(host_b) - before
+    finally:
+        stop(talker)
+    assert heard is not None, "nothing heard over UDP only"
+    assert heard["count"] >= 100, heard
+    assert received >= heard["count"], f"{heard['count']} messages but only {received} UDP datagrams arrived"
