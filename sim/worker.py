@@ -103,13 +103,26 @@ class WorkerVecEnv(VecEnvAttributes):
             raise RuntimeError(f"sim worker {k} (pid {worker.pid}) died with exit code {code}") from e
 
     def _request(self, payloads: list[bytes]) -> np.ndarray:
+        if not self.workers:
+            raise RuntimeError(f"{self.task}: the worker env is closed (or one of its workers died)")
         for k, (worker, payload) in enumerate(zip(self.workers, payloads)):
             try:
                 worker.stdin.write(payload)
                 worker.stdin.flush()
             except BrokenPipeError:
                 self._receive(k, 0)  # raises with the worker's exit code
-        return np.concatenate([self._receive(k, n) for k, n in enumerate(self.sizes)])
+        # Read every worker's reply before raising, so that one worker's error leaves the others in step.
+        parts, first_error = [], None
+        for k, n in enumerate(self.sizes):
+            try:
+                parts.append(self._receive(k, n))
+            except RuntimeError as e:
+                if not self.workers:  # a worker died and close() ran: nothing more to read
+                    raise
+                first_error = first_error or e
+        if first_error:
+            raise first_error
+        return np.concatenate(parts)
 
     def reset(self):
         return split_records(self._request([b"R"] * len(self.workers)))[0]

@@ -51,6 +51,9 @@ def test_crashed_worker_raises_a_clear_error():
         victim.wait()
         with pytest.raises(RuntimeError, match=r"sim worker 1 \(pid \d+\) died with exit code -9"):
             env.step(np.zeros((2, 9), np.float32))
+        assert all(p.poll() is not None for p in [victim])
+        with pytest.raises(RuntimeError, match="closed"):
+            env.step(np.zeros((2, 9), np.float32))
     finally:
         env.close()
 
