@@ -46,12 +46,13 @@ def test_crashed_worker_raises_a_clear_error():
     env = make_vec_env(EnvConfig(task="FrankaReach", num_envs=2, image_size=0), num_workers=2)
     try:
         env.reset()
-        victim = env.workers[1]
+        processes = list(env.workers)
+        victim = processes[1]
         os.kill(victim.pid, signal.SIGKILL)
         victim.wait()
         with pytest.raises(RuntimeError, match=r"sim worker 1 \(pid \d+\) died with exit code -9"):
             env.step(np.zeros((2, 9), np.float32))
-        assert all(p.poll() is not None for p in [victim])
+        assert all(p.poll() is not None for p in processes)  # the survivor was stopped too
         with pytest.raises(RuntimeError, match="closed"):
             env.step(np.zeros((2, 9), np.float32))
     finally:
