@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 N = 60
 
 # Publishes deterministic messages (value i in each) after every stream has a subscriber, plus one latched
-# String on /weights published before anyone listens.
+# 1 MiB PolicyWeights on /weights published before anyone listens.
 PUBLISHER = r"""
 import sys, time, array
 import rclpy
@@ -26,12 +26,13 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, DurabilityPolicy
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float64MultiArray, String
-from precontrol_interfaces.msg import ActionBatch
+from precontrol_interfaces.msg import ActionBatch, PolicyWeights
 count, rate, linger = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
 rclpy.init()
 node = Node("test_publisher")
-weights = node.create_publisher(String, "/weights", QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
-weights.publish(String(data="weights-v1"))
+weights = node.create_publisher(PolicyWeights, "/weights", QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+weights.publish(PolicyWeights(version=1, format="safetensors", config="{}", payload=bytes(range(256)) * 4096,
+                              signature=bytes(32)))
 latched = QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 pubs = {"/latched": node.create_publisher(String, "/latched", latched),
         "/camera/image": node.create_publisher(Image, "/camera/image", 10),
@@ -153,7 +154,8 @@ def test_every_message_recorded_equal_to_what_was_published(recorded):
         assert len(msgs[topic]) == N, topic
     check_stream_values(msgs, N)
     # The latched weights were published before the recorder subscribed: kept through transient_local.
-    assert [m.data for m, _ in msgs["/weights"]] == ["weights-v1"]
+    assert [(m.version, m.format) for m, _ in msgs["/weights"]] == [(1, "safetensors")]
+    assert bytes(msgs["/weights"][0][0].payload) == bytes(range(256)) * 4096
     assert [m.data for m, _ in msgs["/latched"]] == [f"latched-{i}" for i in range(5)]
     times = [t for _, t in msgs["/joint_states"]]
     assert times == sorted(times) and before < times[0] and times[-1] < after
