@@ -1,12 +1,18 @@
 """The trainer end to end on real PyBullet FrankaReach, and its command line."""
 import csv
 import json
+import math
 
 import pytest
+import torch
 
+from learner.actor_critic import ActorCritic, ActorCriticSpec
 from learner.checkpoint import load_policy
+from learner.encoder import load_encoder
 from learner.metrics import read_metrics
-from learner.train import build_parser, main
+from learner.ppo import PPO, PPOConfig
+from learner.rollout import RolloutStorage
+from learner.train import EpisodeWindow, PolicyObservation, build_parser, collect_rollout, main, make_sim_env
 
 REQUIRED_METRICS = ("charts/episodic_return", "charts/success_rate", "charts/SPS", "losses/approx_kl",
                     "losses/clip_fraction", "losses/value_loss", "losses/explained_variance")
@@ -48,3 +54,26 @@ def test_command_line_help_and_bad_values(capsys):
         main(["--obs-kind", "rgb"])
     with pytest.raises(SystemExit, match="total_steps"):
         main(["--total-steps", "10"])
+
+
+def test_pixel_rollout_stores_embeddings_and_updates():
+    torch.set_num_threads(1)  # as the trainer does: more threads than free cores stall on a busy machine
+    encoder = load_encoder("random")
+    env = make_sim_env("FrankaReach", num_envs=2, image_size=encoder.image_size, seed=0, num_workers=1)
+    try:
+        model = ActorCritic(ActorCriticSpec("pixels", env.action_dim, embed_dim=encoder.embed_dim,
+                                            proprio_dim=env.proprio_dim))
+        model.load_final_norm(encoder.final_norm_state())
+        to_policy_obs = PolicyObservation("pixels", encoder)
+        storage = RolloutStorage(4, 2, model.spec.obs_shapes, env.action_dim)
+        first_obs = env.reset()
+        next_obs = collect_rollout(env, model, storage, to_policy_obs(first_obs), to_policy_obs, EpisodeWindow())
+    finally:
+        env.close()
+    assert set(storage.obs) == {"embedding", "proprio"}  # features only: no image tensor in the storage
+    torch.testing.assert_close(storage.obs["embedding"][0], torch.as_tensor(encoder.encode(first_obs.image)))
+    assert storage.obs["embedding"][1:].std(dim=0).max() > 0  # a new embedding each step
+    batch = storage.batch(model.value(next_obs).detach(), 0.99, 0.95, bootstrap_on_timeout=False)
+    metrics = PPO(model, PPOConfig(num_minibatches=2)).update(batch)
+    assert math.isfinite(metrics["losses/value_loss"])
+    assert not torch.equal(model.embedding_norm.weight.detach(), encoder.final_norm_state()["weight"])
