@@ -13,6 +13,7 @@ import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from bag.reader import BagReader
 from bag.writer import BagWriter, Topic
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -228,3 +229,35 @@ def test_plays_a_bag_written_by_rosbags(tmp_path):
     assert "/joint_states" in info and f"Count: {N}" in info and "sensor_msgs/msg/JointState" in info
     got = heard(play_and_listen(tmp_path, path, ["/joint_states"], []), "/joint_states")
     assert [v for _, v in got] == [[float(i)] for i in range(N)]
+
+
+def test_record_of_a_replay_has_the_same_bytes_and_spacing(tmp_path, our_bag):
+    """Bag -> precontrol-bag play -> recorder -> bag: every message's bytes unchanged (up to the zero padding
+    Fast DDS adds to a raw payload to make it a multiple of 4 bytes), its spacing kept."""
+    from test_recorder import start_recorder, stop, wait_for_text
+
+    env = ros_env(tmp_path)
+    again = tmp_path / "again"
+    recorder = start_recorder(again, tmp_path, topics=["/joint_states:sensor_msgs/msg/JointState",
+                                                      "/status:std_msgs/msg/String"])
+    player = subprocess.Popen([sys.executable, "-m", "bag.cli", "play", str(our_bag), "--start-paused"], cwd=ROOT,
+                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # The recorder re-subscribes the latched /status once it sees the player's publisher: discovery is done.
+    wait_for_text(tmp_path / "recorder.log", "re-subscribed /status", recorder)
+    time.sleep(1.0)
+    player.send_signal(signal.SIGUSR1)
+    _, err = player.communicate(timeout=60)
+    assert player.returncode == 0, err
+    time.sleep(0.5)
+    assert stop(recorder) == 0
+    original, replayed = BagReader(our_bag), BagReader(again)
+    for topic in ("/joint_states", "/arm/joint_states", "/status"):
+        before = list(original.messages([topic]))
+        after = list(replayed.messages([topic]))
+        assert len(after) == len(before), topic
+        for a, b in zip(after, before):
+            assert a.data[:len(b.data)] == b.data and a.data[len(b.data):] == bytes(-len(b.data) % 4), topic
+        assert replayed.topics[topic].type == original.topics[topic].type
+    spacing = np.diff([m.log_time for m in replayed.messages(["/joint_states"])]) / 1e9
+    assert abs(np.median(spacing) - PERIOD_NS / 1e9) < 0.005
+    assert "durability: transient_local" in replayed.topics["/status"].offered_qos_profiles
