@@ -105,9 +105,11 @@ HAND_EFFORT = 0.7
 """Joint torque limit (N m) of the Allegro's motors (PixMC's value for its Kuka hand)."""
 HAND_VELOCITY = 6.283
 
-GRASP_POINT = ((0.04, 0.0, -0.015), (HALF_PI, 0.0, HALF_PI))
-"""Grasp point in the palm frame (xyz, rpy): where a ~5 cm object's centre sits in a power grasp, in front of
-the palm below the knuckles, between the closed fingertips and the thumb. Its axes follow the Franka grasp
+GRASP_POINT = ((0.065, 0.0, 0.04), (HALF_PI, 0.0, HALF_PI))
+"""Grasp point in the palm frame (xyz, rpy): where a 4.5-5 cm object's centre sits when the hand closes on
+it, between the closed fingertips and the thumb: 5.4 cm out from the palm's face, 4 cm past the knuckles,
+under the proximal phalanges. Not against the palm: a cube on a table is lower than the Allegro's proximal
+phalanx is long (5.4 cm), so a palm-on-object wrap would drive the fingertips into the table. Its axes follow the Franka grasp
 frame's convention, so the same orientation targets serve both robots: z = approach (out of the palm),
 y = the axis along which fingers and thumb close on the object (the palm's finger direction), x = y cross z."""
 CAMERA_TILT = math.radians(60)
@@ -276,16 +278,24 @@ def write_urdf(path: Path = URDF_PATH) -> Path:
     return path
 
 
-# Power grasp, index/middle/ring: no side swing, all three flexion joints curl; thumb: rotated into opposition,
-# then flexed. Open = straight fingers, thumb at its least rotation (the real hand's joint 12 lower limit).
+# Three key postures; hand_posture(closure) runs through them. Open: straight fingers, thumb at its least
+# rotation (the real hand's joint 12 lower limit), sticking out sideways in the palm's plane. Pre-grasp
+# (closure 0.5): index and ring turned in towards the middle finger, the three fingers hooked down with their
+# tips just beyond the far side of a 4.5-5 cm object at the grasp point, the thumb rotated into opposition
+# with its tip just before the near side: the hand straddles the object, and nothing has pushed it yet.
+# Closed: the tips move towards each other, ~1-2 cm inside the object, so the motors squeeze it (at most
+# HAND_EFFORT per joint) at mid-height.
 HAND_OPEN = (0.0, 0.0, 0.0, 0.0) * 3 + (0.263, 0.0, 0.0, 0.0)
-HAND_CLOSED = (-0.25, 1.2, 1.2, 1.0) + (0.0, 1.2, 1.2, 1.0) + (0.25, 1.2, 1.2, 1.0) + (1.396, 0.6, 0.9, 1.0)
+HAND_PRE_GRASP = (-0.25, 0.1, 0.9, 0.7) + (0.0, 0.1, 0.9, 0.7) + (0.25, 0.1, 0.9, 0.7) + (1.396, 0.36, 0.64, 1.55)
+HAND_CLOSED = (-0.25, 0.2, 1.2, 1.0) + (0.0, 0.2, 1.2, 1.0) + (0.25, 0.2, 1.2, 1.0) + (1.396, 0.36, 1.14, 0.52)
 
 
 def hand_posture(closure: float) -> tuple[float, ...]:
-    """The 16 hand joint targets (HAND_JOINTS order) from open (0.0) to a closed power grasp (1.0)."""
+    """The 16 hand joint targets (HAND_JOINTS order): open (0.0), pre-grasp (0.5), closed on an object at
+    the grasp point (1.0), linear in between."""
     c = min(max(float(closure), 0.0), 1.0)
-    return tuple(o + c * (k - o) for o, k in zip(HAND_OPEN, HAND_CLOSED))
+    start, end, t = (HAND_OPEN, HAND_PRE_GRASP, 2 * c) if c <= 0.5 else (HAND_PRE_GRASP, HAND_CLOSED, 2 * c - 1)
+    return tuple(a + t * (b - a) for a, b in zip(start, end))
 
 
 ARM_HOME = (0.0, 0.0, 0.0, -1.57, 0.0, 0.45, 0.0)

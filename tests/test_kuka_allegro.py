@@ -12,6 +12,7 @@ import pytest
 
 from sim import kuka_allegro, scene
 from sim.camera import WristCamera
+from sim.experts import frame_quaternion
 from sim.kuka_allegro import KUKA_ALLEGRO, hand_posture
 from sim.robot import Robot
 
@@ -140,28 +141,62 @@ def test_pd_at_the_spec_gains_holds_home_and_tracks_an_arm_step(robot):
     assert others.max() < 0.01  # the other joints hold despite the coupling
 
 
-def test_closing_the_hand_grasps_a_5cm_cube_with_at_least_3_fingers(client, robot):
-    palm = robot.link_ids[kuka_allegro.PALM_LINK]
-    palm_position, palm_orientation = robot.link_pose(palm)
-    cube_position = robot.link_position(robot.ee_link_id)
-    cube_mass = 0.1
-    cube = scene.add_box(client, (0.05, 0.05, 0.05), cube_position, (0.9, 0.1, 0.1, 1), mass=cube_mass)
-    pb.resetBasePositionAndOrientation(cube, cube_position, palm_orientation, physicsClientId=client)
-    home = np.array(KUKA_ALLEGRO.home_position)
+def solve_grasp_pose(position, approach, closing_axis, start=KUKA_ALLEGRO.home_position) -> np.ndarray:
+    """Joint positions (J,) that put the grasp point at `position` with the grasp frame's z along `approach`
+    and its y along `closing_axis` (world, unit), hand open. IK on a copy of the robot in a private world (the
+    simulated robot is not moved), walking the grasp frame there from its pose at `start` in 10 steps: one
+    jump lands pybullet's solver in folded, elbow-down branches."""
+    target_orientation = frame_quaternion(np.asarray(approach, float), np.asarray(closing_axis, float))
+    ik_client = pb.connect(pb.DIRECT)
+    try:
+        copy = Robot(ik_client, KUKA_ALLEGRO, ROBOT_BASE, ROBOT_YAW)
+        q = np.array(start)
+        copy.reset(q)
+        start_position, start_orientation = copy.link_pose(copy.ee_link_id)
+        for i in range(1, 11):
+            waypoint = start_position + (np.asarray(position) - start_position) * i / 10
+            orientation = pb.getQuaternionSlerp(start_orientation, target_orientation, i / 10)
+            for _ in range(3):
+                copy.reset(q)
+                q = np.array(pb.calculateInverseKinematics(
+                    copy.body, copy.ee_link_id, list(waypoint), orientation, lowerLimits=list(copy.lower),
+                    upperLimits=list(copy.upper), jointRanges=list(copy.upper - copy.lower), restPoses=list(q),
+                    maxNumIterations=100, physicsClientId=ik_client))
+                q[len(KUKA_ALLEGRO.arm_joints):] = hand_posture(0.0)
+        copy.reset(q)
+        assert np.linalg.norm(copy.link_position(copy.ee_link_id) - position) < 0.005
+        return q
+    finally:
+        pb.disconnect(ik_client)
+
+
+@pytest.mark.parametrize("cube_size", [0.045, 0.05])
+def test_the_hand_grasps_and_lifts_a_cube_from_the_table_with_at_least_3_fingers(client, robot, cube_size):
+    """Hand open above a cube on the table, palm down and the grasp point at the cube's centre (where an
+    expert brings it); closing with hand_posture must touch it with >= 3 fingers and lifting must carry it."""
+    scene.add_table(client)
+    cube_position = np.array([0.5, 0.0, 0.4 + cube_size / 2])
+    palm_down = dict(approach=(0, 0, -1), closing_axis=(0, 1, 0))
+    q_grasp = solve_grasp_pose(cube_position, **palm_down)
+    q_lift = solve_grasp_pose(cube_position + [0, 0, 0.15], **palm_down, start=q_grasp)
+    robot.reset(q_grasp)
+    pb.performCollisionDetection(physicsClientId=client)
+    assert robot.max_arm_contact_force() == 0.0  # a pose the tasks would not reset early
+    cube_mass = 1000.0 * cube_size ** 3
+    cube = scene.add_box(client, (cube_size,) * 3, cube_position, (0.9, 0.1, 0.1, 1), mass=cube_mass)
+    weight = lambda: scene.apply_weight(client, cube, cube_mass)  # the world has no gravity
     n_arm = len(KUKA_ALLEGRO.arm_joints)
-    for k in range(90):  # close over 1 s, then hold 0.5 s
-        target = home.copy()
-        target[n_arm:] = hand_posture(min(1.0, k / 60))
-        control_step(robot, target)
+    target = q_grasp.copy()
+    for k in range(40):  # close over 0.5 s, then hold
+        target[n_arm:] = hand_posture(min(1.0, k / 30))
+        control_step(robot, target, weight)
     touching = {finger_of(robot, c[3]) for c in pb.getContactPoints(robot.body, cube, physicsClientId=client)}
     fingers = touching & set(kuka_allegro.FINGERS)
-    assert len(fingers) >= 3, touching
-    assert "thumb" in fingers  # a grasp needs the opposing thumb
-    # Now the cube gets its weight (the world has no gravity): the grasp must hold it for 1 s.
-    held_at = scene.body_position(client, cube)
-    for _ in range(60):
-        control_step(robot, target, before_substep=lambda: scene.apply_weight(client, cube, cube_mass))
-    assert np.linalg.norm(scene.body_position(client, cube) - held_at) < 0.02
+    assert len(fingers) >= 3 and "thumb" in fingers, touching
+    for k in range(60):  # lift 0.15 m over 40 steps with the hand kept closed, then hold
+        target[:n_arm] = q_grasp[:n_arm] + (q_lift[:n_arm] - q_grasp[:n_arm]) * min(1.0, (k + 1) / 40)
+        control_step(robot, target, weight)
+    assert scene.body_position(client, cube)[2] - cube_position[2] > 0.12
 
 
 def save_png(path: Path, image: np.ndarray) -> None:
@@ -187,11 +222,13 @@ def test_wrist_view_shows_the_table_and_renders_fast(client, robot):
 
     camera = WristCamera(client, robot, 64)
     camera.render()
-    rates = []
-    for _ in range(3):  # best of 3: the machine is shared
-        start = time.perf_counter()
-        for _ in range(40):
-            camera.render()
-        rates.append(40 / (time.perf_counter() - start))
-    print(f"\nKuka wrist view 64x64 TinyRenderer: {max(rates):.0f} fps (best of 3 x 40 frames)")
-    assert max(rates) >= 150
+    # Frames per second of this process's CPU time: the renderer is single-threaded, and CPU time does not
+    # count the time other processes take on this shared machine (wall-clock rate printed alongside).
+    frames = 100
+    wall, cpu = time.perf_counter(), time.process_time()
+    for _ in range(frames):
+        camera.render()
+    cpu_rate = frames / (time.process_time() - cpu)
+    wall_rate = frames / (time.perf_counter() - wall)
+    print(f"\nKuka wrist view 64x64 TinyRenderer: {cpu_rate:.0f} fps per CPU second ({wall_rate:.0f} fps wall-clock)")
+    assert cpu_rate >= 150

@@ -352,7 +352,7 @@
   </link>
   <joint name="grasp_point_joint" type="fixed">
     <parent link="palm_link"/><child link="grasp_point"/>
-    <origin xyz="0.04 0 -0.015" rpy="1.570796327 0 1.570796327"/>
+    <origin xyz="0.065 0 0.04" rpy="1.570796327 0 1.570796327"/>
   </joint>
   <link name="grasp_point">
     <inertial><origin xyz="0 0 0"/><mass value="0.001"/><inertia ixx="1e-07" ixy="0" ixz="0" iyy="1e-07" iyz="0" izz="1e-07"/></inertial>
