@@ -8,8 +8,12 @@ pybullet_data ships the iiwa but no Allegro hand, so this module writes the whol
 The hand sits on the flange the way real Kuka-Allegro set-ups (and PixMC) mount it: fingers along the
 flange axis, palm facing the flange's +x.
 
+Marker links: `grasp_point` (ee_link; see GRASP_POINT), `wrist_camera` (camera_link; looks along its +z, image
+up = its -y), `<finger>_tip` (fingertip_links, the fingertip spheres' centres). `hand_posture(closure)` gives
+the hand targets from open through a pre-grasp to closed on an object at the grasp point.
+
 The generated URDF is committed (sim/assets/kuka_allegro/kuka_allegro.urdf) and uses primitives only, so it
-needs no mesh paths. After editing this file, regenerate it: `python -m sim.kuka_allegro`.
+needs no mesh paths. After editing this file, regenerate it: `python -m sim.kuka_allegro` (a test checks).
 """
 import math
 from pathlib import Path
@@ -99,6 +103,11 @@ FINGER_BASES = {  # finger: (xyz on the palm, roll); the index and ring fingers 
     "ring": ((0, -0.0435, -0.001542), 0.08726646255),
 }
 THUMB_BASE = ((-0.0182, 0.019333, -0.045987), (0, -1.65806278845, -1.5707963259))
+THUMB_JOINT_1_XYZ = (-0.027, 0.005, 0.0399)
+"""The thumb's second joint sits off its base link's axis (SimLab's measured offset)."""
+THUMB_LENGTHS = (None, 0.0177, 0.0514, 0.0423)
+"""Thumb links 1-3: distance from each joint to the next (the last to the tip centre)."""
+THUMB_BASE_SHAPE = ("box", (0.0358, 0.034, 0.0455), (0.0091, -0.009, 0.0145))
 THUMB_LIMITS = ((0.263, 1.396), (-0.105, 1.163), (-0.189, 1.644), (-0.162, 1.719))
 THUMB_MASSES = (0.05, 0.05, 0.12, 0.04, 0.01)
 HAND_EFFORT = 0.7
@@ -109,9 +118,10 @@ GRASP_POINT = ((0.065, 0.0, 0.04), (HALF_PI, 0.0, HALF_PI))
 """Grasp point in the palm frame (xyz, rpy): where a 4.5-5 cm object's centre sits when the hand closes on
 it, between the closed fingertips and the thumb: 5.4 cm out from the palm's face, 4 cm past the knuckles,
 under the proximal phalanges. Not against the palm: a cube on a table is lower than the Allegro's proximal
-phalanx is long (5.4 cm), so a palm-on-object wrap would drive the fingertips into the table. Its axes follow the Franka grasp
-frame's convention, so the same orientation targets serve both robots: z = approach (out of the palm),
-y = the axis along which fingers and thumb close on the object (the palm's finger direction), x = y cross z."""
+phalanx is long (5.4 cm), so wrapping it with the palm on top drives the fingertips into the table.
+Its axes follow the Franka grasp frame's convention, so the same orientation targets serve both robots:
+z = approach (out of the palm), y = the axis along which fingers and thumb close on the object (the palm's
+finger direction; the fingers are on its + side), x = y cross z."""
 CAMERA_TILT = math.radians(60)
 """How far the view is turned from the palm normal towards the fingers."""
 CAMERA_POSE = ((0.06, 0.0, -0.12), (-(HALF_PI - CAMERA_TILT), 0.0, -HALF_PI))
@@ -173,7 +183,7 @@ def _shape_link(name: str, mass: float, kind: str, size, xyz, rgba, rpy=(0, 0, 0
 
 
 def _frame_link(name: str) -> str:
-    """A marker link without geometry (grasp point, camera, fingertip frame); PyBullet needs some mass."""
+    """A marker link without geometry (grasp point, camera); PyBullet needs some mass on every link."""
     return _link(name, 1e-3, (0, 0, 0), (1e-7, 1e-7, 1e-7))
 
 
@@ -234,13 +244,6 @@ def _thumb() -> list[str]:
     return _finger("thumb", origins, axes, THUMB_LIMITS, shapes, (0, 0, THUMB_LENGTHS[3]), THUMB_MASSES)
 
 
-THUMB_JOINT_1_XYZ = (-0.027, 0.005, 0.0399)
-"""The thumb's second joint sits off its base link's axis (SimLab's measured offset)."""
-THUMB_LENGTHS = (None, 0.0177, 0.0514, 0.0423)
-"""Thumb links 1-3: distance from each joint to the next (the last to the tip centre)."""
-THUMB_BASE_SHAPE = ("box", (0.0358, 0.034, 0.0455), (0.0091, -0.009, 0.0145))
-
-
 def build_urdf() -> str:
     """The whole robot as URDF text: iiwa_link_0 (base) ... iiwa_link_7, palm, 4 fingers, marker links."""
     parts = ['<?xml version="1.0"?>',
@@ -299,6 +302,10 @@ def hand_posture(closure: float) -> tuple[float, ...]:
 
 
 ARM_HOME = (0.0, 0.0, 0.0, -1.57, 0.0, 0.45, 0.0)
+"""Upper arm vertical, forearm level, wrist pitched 0.45 rad down: the palm faces the table 0.6 m in front of
+the base, fingers pointing away from the robot and 23 degrees down, grasp point 0.57 m out and 0.63 m up
+(0.23 m above PixMC's table), the wrist camera looking down at the table with the fingers at the top of the
+frame. (A level palm at that distance needs the elbow within 0.2 rad of its limit.)"""
 
 KUKA_ALLEGRO = RobotSpec(
     name="Kuka",
@@ -309,11 +316,18 @@ KUKA_ALLEGRO = RobotSpec(
     camera_link=CAMERA_LINK,
     ee_link=GRASP_LINK,
     fingertip_links=FINGERTIP_LINKS,
+    # sim.robot drives the joints with Bullet's position motor as a first-order lag of time constant
+    # damping / stiffness. Arm: PixMC's stiffness with a quarter of its damping, tau = 0.05 s: a step is
+    # about half done after 3 control steps (60 Hz) and within 2.5% after 12, without overshoot, and a target
+    # moving at the action's full speed (7.5 rad/s) is trailed by ~0.37 rad; with PixMC's 400/80 (0.2 s) that
+    # lag would be 1.5 rad. Hand: PixMC's finger gains for its Kuka (600/15, tau = 25 ms).
     arm_stiffness=400.0,
     arm_damping=20.0,
     hand_stiffness=600.0,
     hand_damping=15.0,
     arm_speed_scale=1.0,
+    # PixMC's Kuka tasks scale all 23 joints by 1 (pixmc/tasks/kuka_*.py); 0.1 is its Franka fingers' value
+    # (metres). At 0.1 the hand would need ~110 control steps to close.
     hand_speed_scale=1.0,
     hand_effort=HAND_EFFORT,
     camera_offset=(0.0, 0.0, 0.0),

@@ -1,5 +1,5 @@
 """The Kuka iiwa + Allegro-style hand model: one URDF body, real Allegro ranges, PD tracking at the spec's
-gains, a power grasp of a 5 cm cube, and cheap wrist rendering. Real PyBullet, in PixMC's scene layout
+gains, grasping and lifting 4.5 and 5 cm cubes from a table, and cheap wrist rendering. Real PyBullet, in PixMC's scene layout
 (robot at (1, 0, 0) facing -x, table top at z = 0.4) and with the tasks' own drive (sim.robot.Robot)."""
 import math
 import time
@@ -64,7 +64,8 @@ def test_committed_urdf_is_the_generated_one():
 def test_urdf_loads_as_one_body_with_the_spec_joints_in_order(client):
     body = pb.loadURDF(KUKA_ALLEGRO.urdf_path, useFixedBase=True, physicsClientId=client)
     assert pb.getNumBodies(physicsClientId=client) == 2  # the floor and the robot: arm and hand are one body
-    infos = [pb.getJointInfo(body, j, physicsClientId=client) for j in range(pb.getNumJoints(body, physicsClientId=client))]
+    infos = [pb.getJointInfo(body, j, physicsClientId=client)
+             for j in range(pb.getNumJoints(body, physicsClientId=client))]
     movable = [info for info in infos if info[2] != pb.JOINT_FIXED]
     assert len(movable) == 23
     assert tuple(info[1].decode() for info in movable) == KUKA_ALLEGRO.joints
@@ -118,12 +119,16 @@ def test_hand_posture_goes_from_the_home_hand_to_a_closed_grasp_within_limits(ro
     assert np.all(distances[2] < 0.06)  # closed: every fingertip wraps close to the grasp point
 
 
-def test_pd_at_the_spec_gains_holds_home_and_tracks_an_arm_step(robot):
+def test_pd_at_the_spec_gains_holds_home_and_tracks_an_arm_step(client, robot):
     home = np.array(KUKA_ALLEGRO.home_position)
+    # The tasks' robot feels no gravity; holding home even under gravity shows the drive and the joint
+    # efforts carry the arm's and the hand's weight.
+    pb.setGravity(0, 0, -9.81, physicsClientId=client)
     for _ in range(60):
         control_step(robot, home)
     q, _ = robot.joint_state()
     assert np.abs(q - home).max() < 0.01
+    pb.setGravity(0, 0, 0, physicsClientId=client)
 
     step = 0.3
     target = home.copy()
@@ -134,7 +139,8 @@ def test_pd_at_the_spec_gains_holds_home_and_tracks_an_arm_step(robot):
         q, _ = robot.joint_state()
         error.append(q[3] - target[3])
     error = np.array(error)
-    assert abs(error[11]) < 0.3 * step  # 70% of the way after 12 control steps (0.2 s)
+    assert abs(error[2]) < 0.7 * step  # under way after 3 control steps (50 ms)
+    assert abs(error[11]) < 0.1 * step  # 90% of the way after 12 control steps (0.2 s)
     assert abs(error[-1]) < 0.01  # settled after 1 s
     assert error.max() < 0.1 * step  # overshoot under 10%
     others = np.delete(np.abs(q - target), 3)
