@@ -220,7 +220,7 @@ def test_wrist_view_shows_the_table_and_renders_fast(client, robot):
     near_table = np.abs(image.astype(float) - table_rgb).max(axis=2) < 60
     assert near_table.mean() > 0.3
 
-    view = pb.computeViewMatrixFromYawPitchRoll((0.6, 0.0, 0.55), 1.4, 125, -25, 0, 2)
+    view = pb.computeViewMatrixFromYawPitchRoll((0.55, 0.0, 0.55), 0.9, 240, -20, 0, 2)
     projection = pb.computeProjectionMatrixFOV(60, 4 / 3, 0.05, 6)
     rgba = pb.getCameraImage(480, 360, view, projection, shadow=0, renderer=pb.ER_TINY_RENDERER,
                              physicsClientId=client)[2]
