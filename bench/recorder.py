@@ -1,7 +1,9 @@
 """The recorder at full rate: 8 camera streams (64x64 rgb8, 60 Hz each, SensorData-like best effort and
 reliable variants) plus /joint_states at 60 Hz, published by one process, recorded by nodes.recorder_node in
 another. Counts what was published against what the bag holds (dropped, goal 0), and reports MB/s written
-and the recorder's CPU use. Prints progress on stderr and one JSON line on stdout.
+and the recorder's CPU use. Side by side, the same streams to a bare subscriber (raw subscriptions that only
+count, same executor): its losses are what DDS and the machine lose without any recording.
+Prints progress on stderr and one JSON line on stdout.
 
     source deploy/env.sh; nice -n 10 .venv/bin/python bench/recorder.py [--seconds 20 --streams 8 --hz 60]
 """
@@ -76,22 +78,57 @@ time.sleep(1.0)
 """
 
 
+# Counts raw messages per topic until SIGINT, then prints the counts as JSON.
+BARE_SUBSCRIBER = r"""
+import json, signal, sys
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image, JointState
+streams, reliability = int(sys.argv[1]), sys.argv[2]
+rclpy.init()
+node = rclpy.create_node("bare_subscriber")
+qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE if reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT)
+counts = {}
+def count(topic):
+    counts[topic] = 0
+    def on_message(data):
+        counts[topic] += 1
+    return on_message
+subs = [node.create_subscription(Image, f"/camera{k}/image", count(f"/camera{k}/image"), qos, raw=True)
+        for k in range(streams)]
+subs.append(node.create_subscription(JointState, "/joint_states", count("/joint_states"), QoSProfile(depth=100), raw=True))
+print("recording to nowhere", flush=True)
+executor = SingleThreadedExecutor()
+executor.add_node(node)
+try:
+    while rclpy.ok():
+        executor.spin_once(timeout_sec=0.1)
+except (KeyboardInterrupt, ExternalShutdownException):
+    pass
+print(json.dumps(counts), flush=True)
+"""
+
+
 def cpu_seconds(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def run(args, reliability: str, workdir: Path) -> dict:
+def run(args, reliability: str, workdir: Path, receiver: str) -> dict:
+    """One publishing run into `receiver` ("recorder" or "bare_subscriber")."""
     env = dict(os.environ, PYTHONPATH=str(ROOT), ROS_LOG_DIR=str(workdir / "roslog"))
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     bag_dir = workdir / f"bag_{reliability}"
     topics = [f"'/camera{k}/image:sensor_msgs/msg/Image'" for k in range(args.streams)]
     topics.append("'/joint_states:sensor_msgs/msg/JointState'")
-    log_path = workdir / f"recorder_{reliability}.log"
-    recorder = subprocess.Popen(
-        [sys.executable, "-m", "nodes.recorder_node", "--ros-args", "-p", f"output_dir:={bag_dir}",
-         "-p", f"topics:=[{','.join(topics)}]"], cwd=ROOT, env=env, stdout=open(log_path, "wb"),
-        stderr=subprocess.STDOUT)
+    log_path = workdir / f"{receiver}_{reliability}.log"
+    if receiver == "recorder":
+        argv = [sys.executable, "-m", "nodes.recorder_node", "--ros-args", "-p", f"output_dir:={bag_dir}",
+                "-p", f"topics:=[{','.join(topics)}]"]
+    else:
+        argv = [sys.executable, "-c", BARE_SUBSCRIBER, str(args.streams), reliability]
+    recorder = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=open(log_path, "wb"), stderr=subprocess.STDOUT)
     deadline = time.time() + 30
     while "recording to" not in log_path.read_text(errors="replace"):
         if recorder.poll() is not None or time.time() > deadline:
@@ -107,18 +144,22 @@ def run(args, reliability: str, workdir: Path) -> dict:
     recorder.send_signal(signal.SIGINT)
     recorder.wait(timeout=30)
     published = json.loads(pub.stdout.strip().splitlines()[-1])
-    recorded = BagReader(bag_dir).message_counts()
-    dropped = {t: n - recorded.get(t, 0) for t, n in published["counts"].items()}
-    size_mb = sum(p.stat().st_size for p in bag_dir.glob("*.mcap")) / 1e6
-    payload_mb = sum(published["counts"].values()) and \
-        (published["counts"]["/camera0/image"] * args.streams * args.size * args.size * 3) / 1e6
-    return {"reliability": reliability, "published": sum(published["counts"].values()),
-            "recorded": sum(recorded.get(t, 0) for t in published["counts"]),
-            "dropped": sum(dropped.values()), "dropped_by_topic": {t: d for t, d in dropped.items() if d},
-            "publisher_late_ticks": published["late_ticks"], "publish_wall_s": round(published["wall_s"], 2),
-            "file_mb": round(size_mb, 2), "image_payload_mb": round(payload_mb, 2),
-            "written_mb_per_s": round(size_mb / published["wall_s"], 2),
-            "recorder_cpu_percent": round(100 * cpu / wall, 1)}
+    if receiver == "recorder":
+        received = BagReader(bag_dir).message_counts()
+    else:
+        received = json.loads(log_path.read_text().strip().splitlines()[-1])
+    dropped = {t: n - received.get(t, 0) for t, n in published["counts"].items()}
+    result = {"receiver": receiver, "reliability": reliability, "published": sum(published["counts"].values()),
+              "received": sum(received.get(t, 0) for t in published["counts"]),
+              "dropped": sum(dropped.values()), "dropped_by_topic": {t: d for t, d in dropped.items() if d},
+              "publisher_late_ticks": published["late_ticks"], "publish_wall_s": round(published["wall_s"], 2),
+              "receiver_cpu_percent": round(100 * cpu / wall, 1)}
+    if receiver == "recorder":
+        size_mb = sum(p.stat().st_size for p in bag_dir.glob("*.mcap")) / 1e6
+        payload_mb = published["counts"]["/camera0/image"] * args.streams * args.size * args.size * 3 / 1e6
+        result.update(file_mb=round(size_mb, 2), image_payload_mb=round(payload_mb, 2),
+                      written_mb_per_s=round(size_mb / published["wall_s"], 2))
+    return result
 
 
 def main():
@@ -135,8 +176,9 @@ def main():
         workdir.mkdir(parents=True, exist_ok=True)
         results = []
         for reliability in args.reliability:
-            results.append(run(args, reliability, workdir))
-            print(f"[bench] {json.dumps(results[-1])}", file=sys.stderr, flush=True)
+            for receiver in ("recorder", "bare_subscriber"):
+                results.append(run(args, reliability, workdir, receiver))
+                print(f"[bench] {json.dumps(results[-1])}", file=sys.stderr, flush=True)
     print(json.dumps({"bench": "recorder", "streams": args.streams, "size": args.size, "hz": args.hz,
                       "seconds": args.seconds, "runs": results}))
 

@@ -3,12 +3,14 @@
     python -m nodes.recorder_node --ros-args -p output_dir:=runs/x/bag \
         -p "topics:=['/camera/image:sensor_msgs/msg/Image', '/joint_states']"
 
-Topics given with a type are subscribed before anything is discovered, so their first messages are kept;
-every other topic (and a listed topic without a type) is subscribed when graph polling finds a publisher.
-Subscriptions are raw (the CDR bytes go to the file untouched) and follow the publishers' offered QoS the
-way rosbag2 adapts it: reliable only if every publisher is, transient_local only if every publisher is
-(so latched data such as weights is recorded), re-subscribing when publishers change; messages seen twice
-across a re-subscription are dropped by (source timestamp, sequence number).
+Topics given with a type are subscribed before anything is discovered (best effort, volatile: compatible
+with every publisher), so their first messages are kept; every other topic (and a listed topic without a
+type) is subscribed when graph polling finds a publisher. Subscriptions are raw (the CDR bytes go to the file
+untouched) and follow the publishers' offered QoS the way rosbag2 adapts it: reliable only if every publisher
+is, transient_local only if every publisher is (so latched data such as weights is recorded). A QoS change
+makes a new subscription first; the old one is dropped only once the new one has matched every publisher,
+so nothing is lost in between, and messages that arrive through both are recorded once, by (source
+timestamp, sequence number).
 Times: log_time = the DDS reception timestamp, publish_time = the publisher's source timestamp, both from
 the message info rclpy passes to a two-argument callback.
 SIGINT/SIGTERM close the bag (summary, metadata.yaml); after SIGKILL run `precontrol-bag recover`.
@@ -84,6 +86,8 @@ class TopicRecording:
         self.name, self.type, self.msg_type = name, type_name, msg_type
         self.subscription = None
         self.qos = None
+        self.retiring = []
+        """Subscriptions replaced by `subscription`, kept until it has matched every publisher."""
         self.registered = False
         """Whether the bag has the topic yet (done at its first message, when its publishers are known)."""
         self.recent = collections.deque(maxlen=1000)
@@ -116,7 +120,7 @@ class RecorderNode(PrecontrolNode):
         for entry in c.topics:
             name, _, type_name = (part.strip() for part in entry.partition(":"))
             if type_name:
-                self._subscribe(name, type_name, QoSProfile(depth=c.depth))
+                self._subscribe(name, type_name, QoSProfile(depth=c.depth, reliability=ReliabilityPolicy.BEST_EFFORT))
             else:
                 self._wanted_untyped.add(name)
         self.create_timer(c.poll_period_s, self.poll_graph)
@@ -138,7 +142,7 @@ class RecorderNode(PrecontrolNode):
                 return
             rec = self.recordings[name] = TopicRecording(name, type_name, msg_type)
         elif rec.subscription is not None:
-            self.destroy_subscription(rec.subscription)
+            rec.retiring.append(rec.subscription)
             self.get_logger().info(f"re-subscribed {name} as {profile.reliability.name.lower()}, "
                                    f"{profile.durability.name.lower()} to match its publishers")
         rec.qos = profile
@@ -160,6 +164,10 @@ class RecorderNode(PrecontrolNode):
             if rec is None or (rec.qos.reliability, rec.qos.durability) != (profile.reliability, profile.durability):
                 type_name = rec.type if rec else publishers[0].topic_type
                 self._subscribe(name, type_name, profile)
+            elif rec.retiring and rec.subscription.get_publisher_count() >= len(publishers):
+                for old in rec.retiring:
+                    self.destroy_subscription(old)
+                rec.retiring.clear()
 
     def _register(self, rec: TopicRecording):
         publishers = self.get_publishers_info_by_topic(rec.name)
@@ -179,7 +187,8 @@ class RecorderNode(PrecontrolNode):
             except FileNotFoundError as e:
                 self.get_logger().warning(f"cannot record {rec.name}: no message definition ({e})")
                 self.unrecordable.add(rec.name)
-                self.destroy_subscription(rec.subscription)
+                for sub in [rec.subscription, *rec.retiring]:
+                    self.destroy_subscription(sub)
                 del self.recordings[rec.name]
                 return
         try:
