@@ -34,7 +34,7 @@ class EncoderNodeConfig:
     max_wait_s: float = 0.005
     """longest wait for a fuller batch after the oldest pending image batch arrived"""
     precision: str = "auto"
-    """"auto" (bf16 where the CPU computes it natively), "fp32" or "bf16""""
+    """"auto" (bf16 where the CPU computes it natively), "fp32" or "bf16" """
     torch_threads: int = 1
     """torch threads of the forward pass"""
     diagnostics_period_s: float = 5.0
