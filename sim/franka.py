@@ -59,13 +59,19 @@ def lowpoly_urdf_path() -> str:
     """Writes the low-poly URDF into the cache once (atomically: workers may race) and returns its path."""
     text = lowpoly_urdf_text()
     digest = hashlib.sha256(text.encode()).hexdigest()[:12]
-    path = cache_dir() / f"panda_lowpoly_{digest}.urdf"
-    if not path.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile("w", dir=path.parent, suffix=".tmp", delete=False) as f:
-            f.write(text)
-        os.replace(f.name, path)
-    return str(path)
+    for directory in (cache_dir(), Path(tempfile.gettempdir()) / "precontrol"):  # the home may be read-only
+        path = directory / f"panda_lowpoly_{digest}.urdf"
+        if path.exists():
+            return str(path)
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            with tempfile.NamedTemporaryFile("w", dir=directory, suffix=".tmp", delete=False) as f:
+                f.write(text)
+            os.replace(f.name, path)
+            return str(path)
+        except OSError:
+            continue
+    raise RuntimeError(f"cannot write the low-poly Panda URDF into {cache_dir()} nor {tempfile.gettempdir()}")
 
 
 FRANKA = RobotSpec(
