@@ -238,6 +238,15 @@ def load_bank(cfg: PretrainConfig) -> tuple[np.ndarray, dict[str, int]]:
     return np.concatenate(banks), counts
 
 
+def holdout_indices(counts: list[int], n: int, seed: int) -> np.ndarray:
+    """n bank indices drawn evenly from every source (the bank holds the sources one after another)."""
+    rng = np.random.default_rng(seed)
+    starts = np.cumsum([0] + counts[:-1])
+    picks = [start + rng.choice(count, min(count, -(-n // len(counts))), replace=False)
+             for start, count in zip(starts, counts)]
+    return np.sort(np.concatenate(picks)[:n]) if n else np.zeros(0, np.int64)
+
+
 def train(cfg: PretrainConfig, resume: bool = False, command: str = "") -> Path:
     out = Path(cfg.out)
     if resume:
@@ -251,9 +260,9 @@ def train(cfg: PretrainConfig, resume: bool = False, command: str = "") -> Path:
         torch.set_num_threads(cfg.threads)
 
     bank_np, counts = load_bank(cfg)
-    order = np.random.default_rng(cfg.seed).permutation(len(bank_np))
     bank = torch.from_numpy(bank_np)
-    holdout, train_idx = order[: cfg.holdout], order[cfg.holdout:]
+    holdout = holdout_indices(list(counts.values()), cfg.holdout, cfg.seed)
+    train_idx = np.setdiff1d(np.arange(len(bank_np)), holdout)
     steps_per_epoch = len(train_idx) // cfg.batch_size
     if steps_per_epoch == 0:
         raise ValueError(f"{len(train_idx)} training images are fewer than one batch of {cfg.batch_size}")

@@ -1,0 +1,170 @@
+"""Linear probe: is the frozen embedding a real representation of the scene?
+
+FrankaReach wrist frames are embedded by each encoder; a ridge regressor maps embedding -> goal position (world
+frame), goal - hand (what the camera sees) and hand position (the camera's own pose, seen as the table's), fitted on a train split of episodes and scored on held-out
+episodes (each reset draws a new goal, so no goal appears in both splits). Raw pixels give a reference.
+
+    python -m learner.probe [--encoders default,random] [--episodes 800] [--out runs/probe]
+Prints a table and one JSON line; writes probe.json and probe.png (predicted vs true, test split) to --out.
+"""
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from learner.encoder import load_encoder  # noqa: E402
+
+# FrankaReach's oracle state: proprio (18), then hand (3), goal (3), goal - hand (3) (sim/tasks.py).
+PROPRIO_DIM = 18
+TARGETS = {"goal": slice(PROPRIO_DIM + 3, PROPRIO_DIM + 6), "goal_minus_hand": slice(PROPRIO_DIM + 6, PROPRIO_DIM + 9),
+           "hand": slice(PROPRIO_DIM, PROPRIO_DIM + 3)}
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    episodes: int = 800
+    """Goals drawn (one per env reset); frames of one episode stay in one split."""
+    frames_per_episode: int = 3
+    """Frames taken along each episode's random motion, every `frame_every` steps from the reset."""
+    frame_every: int = 4
+    """Control steps between the frames of an episode."""
+    num_envs: int = 8
+    """Envs stepped together."""
+    test_fraction: float = 0.25
+    """Fraction of episodes held out for scoring."""
+    seed: int = 0
+    """Seeds the envs, the motions and the split."""
+
+
+def collect_frames(cfg: ProbeConfig, image_size: int) -> dict[str, np.ndarray]:
+    """-> images (M, S, S, 3) uint8, episode (M,), and each TARGETS entry (M, 3), M = episodes x frames."""
+    from sim import EnvConfig, make_vec_env
+
+    env = make_vec_env(EnvConfig(task="FrankaReach", num_envs=cfg.num_envs, image_size=image_size, seed=cfg.seed))
+    rng = np.random.default_rng(cfg.seed)
+    images, states, episodes = [], [], []
+    try:
+        for round_ in range(-(-cfg.episodes // cfg.num_envs)):
+            obs = env.reset()
+            action = np.zeros((cfg.num_envs, env.action_dim), np.float32)
+            for step in range(cfg.frames_per_episode * cfg.frame_every):
+                if step % cfg.frame_every == 0:
+                    images.append(obs.image)
+                    states.append(obs.state)
+                    episodes.append(round_ * cfg.num_envs + np.arange(cfg.num_envs))
+                # Smooth random motion, so that the hand (and the view) moves about the home pose.
+                action = np.clip(0.9 * action + 0.15 * rng.standard_normal(action.shape), -1, 1).astype(np.float32)
+                obs, _, _, _ = env.step(action)
+    finally:
+        env.close()
+    state = np.concatenate(states)
+    out = {"images": np.concatenate(images), "episode": np.concatenate(episodes)}
+    out.update({name: state[:, s].astype(np.float64) for name, s in TARGETS.items()})
+    return out
+
+
+def ridge_fit_predict(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, lam: float) -> np.ndarray:
+    """Ridge regression on standardised features (dual form: n x n, so pixel features stay cheap).
+
+    x: (n, d), y: (n, k) -> predictions (m, k)."""
+    mean, std = x_train.mean(0), x_train.std(0) + 1e-6
+    a, b = (x_train - mean) / std, (x_test - mean) / std
+    y_mean = y_train.mean(0)
+    gram = a @ a.T
+    alpha = np.linalg.solve(gram + lam * a.shape[1] * np.eye(len(a)), y_train - y_mean)
+    return b @ (a.T @ alpha) + y_mean
+
+
+def r2(y: np.ndarray, pred: np.ndarray) -> float:
+    """Coefficient of determination, averaged over the output coordinates."""
+    return float(np.mean(1 - ((y - pred) ** 2).sum(0) / ((y - y.mean(0)) ** 2).sum(0)))
+
+
+def probe_features(features: np.ndarray, data: dict, train: np.ndarray, test: np.ndarray, seed: int) -> dict:
+    """Ridge with its strength chosen on a validation split of train episodes; -> test R^2 and RMSE per target."""
+    rng = np.random.default_rng(seed)
+    train_episodes = np.unique(data["episode"][train])
+    val_episodes = rng.choice(train_episodes, len(train_episodes) // 5, replace=False)
+    val = train & np.isin(data["episode"], val_episodes)
+    fit = train & ~val
+    x = features.astype(np.float64)
+    result = {}
+    for name in TARGETS:
+        y = data[name]
+        scores = {lam: r2(y[val], ridge_fit_predict(x[fit], y[fit], x[val], lam)) for lam in 10.0 ** np.arange(-4, 3)}
+        lam = max(scores, key=scores.get)
+        pred = ridge_fit_predict(x[train], y[train], x[test], lam)
+        result[name] = {"r2": round(r2(y[test], pred), 4), "rmse_cm": round(100 * float(np.sqrt(((y[test] - pred) ** 2).sum(1).mean())), 2),
+                        "ridge_lambda": float(lam), "pred": pred}
+    return result
+
+
+def save_figure(path: Path, results: dict, data: dict, test: np.ndarray) -> None:
+    names = list(results)
+    fig, axes = plt.subplots(len(TARGETS), len(names), figsize=(3.2 * len(names), 3.2 * len(TARGETS)), squeeze=False)
+    for j, name in enumerate(names):
+        for i, target in enumerate(TARGETS):
+            ax = axes[i, j]
+            y, pred = data[target][test], results[name][target]["pred"]
+            for k, axis in enumerate("xyz"):
+                ax.scatter(y[:, k], pred[:, k], s=3, alpha=0.4, label=axis)
+            lo, hi = y.min(), y.max()
+            ax.plot([lo, hi], [lo, hi], "k--", lw=0.8)
+            ax.set_title(f"{name}: {target}\nR2 {results[name][target]['r2']:.3f}", fontsize=9)
+            ax.set_xlabel("true (m)", fontsize=8)
+            ax.set_ylabel("predicted (m)", fontsize=8)
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="linear probe of frozen encoders on FrankaReach goal positions")
+    parser.add_argument("--encoders", default="default,random", help="load_encoder sources, comma-separated")
+    parser.add_argument("--precision", default="auto")
+    parser.add_argument("--out", default="runs/probe")
+    for name, field in ProbeConfig.__dataclass_fields__.items():
+        parser.add_argument("--" + name.replace("_", "-"), dest=name, type=type(field.default), default=field.default)
+    args = parser.parse_args(argv)
+    cfg = ProbeConfig(**{k: getattr(args, k) for k in ProbeConfig.__dataclass_fields__})
+    encoders = {source: load_encoder(source, precision=args.precision) for source in args.encoders.split(",")}
+    sizes = {e.image_size for e in encoders.values()}
+    if len(sizes) != 1:
+        raise ValueError(f"the encoders take different image sizes {sorted(sizes)}; probe them separately")
+    start = time.perf_counter()
+    data = collect_frames(cfg, sizes.pop())
+    print(f"[probe] {len(data['images'])} frames of {cfg.episodes} episodes in {time.perf_counter() - start:.0f} s",
+          flush=True)
+    rng = np.random.default_rng(cfg.seed)
+    episodes = np.unique(data["episode"])
+    test = np.isin(data["episode"], rng.choice(episodes, int(len(episodes) * cfg.test_fraction), replace=False))
+    train = ~test
+
+    features = {name: enc.encode(data["images"]) for name, enc in encoders.items()}
+    features["pixels"] = data["images"].reshape(len(data["images"]), -1).astype(np.float32) / 255.0
+    results = {name: probe_features(f, data, train, test, cfg.seed) for name, f in features.items()}
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_figure(out / "probe.png", results, data, test)
+    summary = {"probe": "FrankaReach goal position, ridge on frozen CLS embeddings", "config": asdict(cfg),
+               "frames": {"train": int(train.sum()), "test": int(test.sum())},
+               "results": {name: {t: {k: v for k, v in r.items() if k != "pred"} for t, r in res.items()}
+                           for name, res in results.items()}}
+    (out / "probe.json").write_text(json.dumps(summary, indent=1))
+    print(f"{'features':>40} | " + " | ".join(f"{t + ' R2':>17} {'rmse cm':>8}" for t in TARGETS))
+    for name, res in summary["results"].items():
+        print(f"{name:>40} | " + " | ".join(f"{res[t]['r2']:17.3f} {res[t]['rmse_cm']:8.2f}" for t in TARGETS))
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()
