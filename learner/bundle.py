@@ -21,6 +21,7 @@ import json
 import shutil
 import sys
 import tempfile
+import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
@@ -28,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 
 from learner.actor_critic import ActorCritic, ActorCriticSpec
@@ -285,10 +287,26 @@ class PolicyBundle:
     def joint_names(self) -> tuple[str, ...]:
         return self.observation.joint_names
 
-    def embed(self, rgb: np.ndarray) -> np.ndarray:
-        """One camera frame (H, W, 3) uint8 RGB of any size -> (D,) float32 embedding."""
-        square = np.ascontiguousarray(center_square(rgb))  # crops before any float conversion: less work
-        return self.encoder.encode(square[None])[0]
+    def encoder_input(self, image: np.ndarray, bgr: bool = False) -> np.ndarray:
+        """One camera frame (H, W, 3) uint8 of any size, RGB (or BGR with bgr=True) -> (1, S, S, 3) uint8 RGB at
+        the encoder's size S: the centred square, resized with antialiased bilinear interpolation.
+
+        Resizing the uint8 pixels (torch's fast path) before any float conversion, and swapping channels only
+        after it, keeps a 640x480 frame well under a millisecond; the result differs from resizing floats by
+        uint8 rounding only."""
+        square = center_square(image)
+        size = self.encoder.image_size
+        with warnings.catch_warnings():  # a read-only view of the message's buffer: only ever read
+            warnings.simplefilter("ignore", UserWarning)
+            x = torch.from_numpy(square).permute(2, 0, 1)[None]  # (1, 3, S', S'), channels-last in memory
+        if x.shape[-1] != size:
+            x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+        pixels = x.permute(0, 2, 3, 1).numpy()
+        return np.ascontiguousarray(pixels[..., ::-1] if bgr else pixels)
+
+    def embed(self, image: np.ndarray, bgr: bool = False) -> np.ndarray:
+        """One camera frame (H, W, 3) uint8 (RGB, or BGR with bgr=True) of any size -> (D,) float32 embedding."""
+        return self.encoder.encode(self.encoder_input(image, bgr))[0]
 
     def act(self, embedding: np.ndarray, position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
         """Deterministic action (the policy mean), (A,) float64, from an embedding (D,) and joints (J,)."""

@@ -14,6 +14,7 @@ JSON status on `~/status` (std_msgs/String): state, input ages, inference latenc
 """
 import array
 import json
+import os
 import sys
 import threading
 import time
@@ -30,13 +31,15 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from learner.bundle import load_bundle
-from msgs_py.image import image_to_rgb
+from msgs_py.image import image_to_numpy
 from msgs_py.joints import joint_arrays
 from nodes.base import PrecontrolNode, run_node
 from nodes.safety import RUNNING, WAITING, CommandGate, SafeCommander, make_limits
 
 OUTPUTS = ("forward_command", "joint_trajectory")
 ENCODINGS = ("rgb8", "bgr8")
+ENCODER_NICENESS = 3
+"""How much nicer (lower CPU priority) the encoder thread is than the command thread (Linux)."""
 # Commands and e-stops must arrive; a reliable reader also matches best-effort e-stop writers' reliable peers.
 RELIABLE = QoSProfile(depth=10)
 
@@ -103,7 +106,9 @@ class PolicyNodeConfig:
 
 @dataclass(frozen=True)
 class Frame:
-    rgb: np.ndarray
+    pixels: np.ndarray
+    """(H, W, 3) uint8, a view of the message's buffer."""
+    bgr: bool
     stamp: object
     """The image's header stamp (builtin_interfaces/Time)."""
     received: float
@@ -134,29 +139,36 @@ class EncoderWorker:
         self.thread = threading.Thread(target=self._run, name="encoder", daemon=True)
         self.thread.start()
 
-    def submit(self, rgb: np.ndarray, stamp, received: float) -> None:
+    def submit(self, pixels: np.ndarray, bgr: bool, stamp, received: float) -> None:
         with self.condition:
             if self.pending is not None:
                 self.skipped += 1
             self.sequence += 1
-            self.pending = Frame(rgb, stamp, received, self.sequence)
+            self.pending = Frame(pixels, bgr, stamp, received, self.sequence)
             self.condition.notify()
 
     def _run(self) -> None:
+        # Under CPU contention the command timer must win over the encoder: a late image only ages (and the
+        # watchdog sees it), a late command period is a robot that is not being told to hold.
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
+                           min(19, os.getpriority(os.PRIO_PROCESS, 0) + ENCODER_NICENESS))
+        except (AttributeError, OSError):  # not Linux: threads share the process priority
+            pass
         while True:
             with self.condition:
                 self.condition.wait_for(lambda: self.pending is not None or self.closed)
                 if self.closed:
                     return
                 frame, self.pending = self.pending, None
-            started = time.perf_counter()
+            started, cpu_started = time.perf_counter(), time.thread_time()
             try:
-                embedding = self.embed(frame.rgb)
+                embedding = self.embed(frame.pixels, frame.bgr)
             except Exception as error:  # a frame the encoder cannot take must not end the thread
                 self.logger.error(f"encoder failed on a frame: {type(error).__name__}: {error}",
                                   throttle_duration_sec=5.0)
                 continue
-            self.on_done(frame, embedding, time.perf_counter() - started)
+            self.on_done(frame, embedding, time.perf_counter() - started, time.thread_time() - cpu_started)
 
     def close(self) -> None:
         with self.condition:
@@ -166,6 +178,7 @@ class EncoderWorker:
 
 
 def percentiles(values) -> dict[str, float]:
+    values = tuple(values)  # one C-level copy: the encoder thread may append meanwhile
     if not values:
         return {"p50": None, "p99": None}
     p50, p99 = np.percentile(np.asarray(values), [50, 99])
@@ -204,7 +217,7 @@ class PolicyNode(PrecontrolNode):
         self.position = self.velocity = self.joint_time = None
         self.missing_joints: list[str] = []
         self.counts: Counter[str] = Counter()
-        self.embed_ms, self.act_ms = deque(maxlen=300), deque(maxlen=300)
+        self.embed_ms, self.embed_cpu_ms, self.act_ms = deque(maxlen=300), deque(maxlen=300), deque(maxlen=300)
         self.encoder_worker = EncoderWorker(self.bundle.embed, self.on_embedding, self.get_logger())
 
         message_type = Float64MultiArray if cfg.output == "forward_command" else JointTrajectory
@@ -252,12 +265,14 @@ class PolicyNode(PrecontrolNode):
                 f"refusing camera images with encoding {msg.encoding!r} ({self.counts['rejected_images']} so far): "
                 f"the policy needs one of {ENCODINGS}; holding until they arrive", throttle_duration_sec=5.0)
             return
-        self.encoder_worker.submit(image_to_rgb(msg), msg.header.stamp, time.monotonic())
+        pixels = image_to_numpy(msg)  # validates sizes; BGR is swapped after resizing, where it is cheap
+        self.encoder_worker.submit(pixels, msg.encoding == "bgr8", msg.header.stamp, time.monotonic())
         self.counts["images"] += 1
 
-    def on_embedding(self, frame: Frame, embedding: np.ndarray, seconds: float) -> None:
-        """Called by the encoder thread with each finished embedding."""
+    def on_embedding(self, frame: Frame, embedding: np.ndarray, seconds: float, cpu_seconds: float) -> None:
+        """Called by the encoder thread with each finished embedding (wall and this thread's CPU time)."""
         self.embed_ms.append(1e3 * seconds)
+        self.embed_cpu_ms.append(1e3 * cpu_seconds)
         if not np.all(np.isfinite(embedding)):  # the watchdog holds on the previous one going stale
             self.non_finite_embeddings += 1
             self.get_logger().error("the encoder produced a non-finite embedding; dropped", throttle_duration_sec=5.0)
@@ -360,7 +375,9 @@ class PolicyNode(PrecontrolNode):
             "rate_hz": self.rate_hz, "command_joints": list(self.command_joints),
             "image_age_s": age(None if self.embedded is None else self.embedded.received), "joint_age_s": age(self.joint_time),
             "estop_input": commander.gate.estop_input, "estop_latched": commander.gate.estop_reason is not None,
-            "inference_ms": {"embed": percentiles(self.embed_ms), "policy": percentiles(self.act_ms)},
+            # embed_cpu: the encoder thread's own CPU time, what embed would be on an otherwise idle core.
+            "inference_ms": {"embed": percentiles(self.embed_ms), "embed_cpu": percentiles(self.embed_cpu_ms),
+                             "policy": percentiles(self.act_ms)},
             "limit_hits": dict(commander.filter.hits), "counts": {**self.counts, **commander.counts},
             "malformed_messages": dict(self.malformed_messages), "missing_joints": self.missing_joints,
             "frames_skipped": self.encoder_worker.skipped, "non_finite_embeddings": self.non_finite_embeddings,

@@ -15,10 +15,12 @@ from learner.train import TrainConfig
 FRANKA_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8)) + ("panda_finger_joint1", "panda_finger_joint2")
 
 
-def make_run(run_dir: Path, action_bias: list[float] | None = None, iteration: int = 3) -> Path:
+def make_run(run_dir: Path, action_bias: list[float] | None = None, iteration: int = 3,
+             encoder_source: str = "random") -> Path:
     """A run directory with one checkpoint (iter_<iteration>). action_bias (9,): added to the actor head's bias,
-    so the policy mean saturates there (a policy that pushes joints against their limits)."""
-    encoder = load_encoder("random", precision="fp32", device="cpu")
+    so the policy mean saturates there (a policy that pushes joints against their limits). encoder_source: as
+    TrainConfig.encoder."""
+    encoder = load_encoder(encoder_source, precision="fp32", device="cpu")
     torch.manual_seed(0)
     actor_critic = ActorCritic(ActorCriticSpec("pixels", len(FRANKA_JOINTS), embed_dim=encoder.embed_dim,
                                                proprio_dim=2 * len(FRANKA_JOINTS)))
@@ -26,7 +28,7 @@ def make_run(run_dir: Path, action_bias: list[float] | None = None, iteration: i
     if action_bias is not None:
         with torch.no_grad():
             actor_critic.actor[-1].bias += torch.tensor(action_bias, dtype=torch.float32)
-    cfg = TrainConfig(task="FrankaReach", obs_kind="pixels", encoder="random", num_envs=4, horizon=8,
+    cfg = TrainConfig(task="FrankaReach", obs_kind="pixels", encoder=encoder_source, num_envs=4, horizon=8,
                       total_steps=32 * iteration, run_dir=str(run_dir))
     ppo = PPO(actor_critic, PPOConfig(num_iterations=iteration))
     state = {"global_step": 32 * iteration, "iteration": iteration, "train_seconds": 1.0, "train_config": asdict(cfg)}
@@ -34,6 +36,6 @@ def make_run(run_dir: Path, action_bias: list[float] | None = None, iteration: i
     return run_dir
 
 
-def make_bundle(tmp_path: Path, action_bias: list[float] | None = None) -> Path:
-    run = make_run(tmp_path / "run", action_bias)
+def make_bundle(tmp_path: Path, action_bias: list[float] | None = None, encoder_source: str = "random") -> Path:
+    run = make_run(tmp_path / "run", action_bias, encoder_source=encoder_source)
     return export_bundle(run, tmp_path / "bundle")

@@ -48,10 +48,16 @@ def test_bundle_is_self_contained_and_acts_like_the_checkpoint(bundle_dir):
 
     # Same embedding as the encoder the run trained with, same action as the checkpoint's policy.
     rng = np.random.default_rng(0)
-    frame = rng.integers(0, 256, (48, 80, 3), dtype=np.uint8)  # wider than tall: the centre square is taken
+    encoder = load_encoder("random", precision="fp32", device="cpu")
+    frame = rng.integers(0, 256, (64, 96, 3), dtype=np.uint8)  # wider than tall: the centre square is taken
     embedding = bundle.embed(frame)
-    reference = load_encoder("random", precision="fp32", device="cpu").encode(center_square(frame)[None].copy())[0]
-    np.testing.assert_allclose(embedding, reference, atol=1e-5)
+    np.testing.assert_allclose(embedding, encoder.encode(frame[None, :, 16:80])[0], atol=1e-5)
+    np.testing.assert_array_equal(bundle.embed(np.ascontiguousarray(frame[:, :, ::-1]), bgr=True), embedding)
+    # A camera-sized frame: resized as uint8, close to the encoder's own float resize.
+    camera = np.repeat(np.repeat(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), 10, 0), 10, 1)  # 480x640
+    ours, theirs = bundle.embed(camera), encoder.encode(center_square(camera)[None].copy())[0]
+    assert bundle.encoder_input(camera).shape == (1, 64, 64, 3)
+    assert np.dot(ours, theirs) / np.linalg.norm(ours) / np.linalg.norm(theirs) > 0.999
     q = np.array([0.0, -0.79, 0.0, -2.1, 0.0, 2.09, -2.36, 0.035, 0.035])
     qd = rng.normal(size=9)
     proprio = bundle.observation.proprio(q, qd)

@@ -1,0 +1,108 @@
+"""Latency of the policy node, camera image in -> joint command out, against the stand-in robot over real DDS.
+
+    python bench/policy_latency.py [--seconds 15] [--rate 0] [--precision auto]
+
+For the CPU default encoder architecture and for ViT-S/16 at 224 px (random weights: timing only), runs the
+stand-in robot (640x480 bgr8 camera at 30 Hz, joint states at 100 Hz) and the policy node with trace:=true, and
+reports p50 / p99 (ms) of:
+- end_to_end: the image's header stamp (set by the stand-in when it publishes) -> the receive time, here, of
+  the first command the node computed from that image. Includes DDS both ways, decoding, the encoder, the
+  policy, the safety filter and the wait for the next tick of the fixed-rate command timer (up to 1 / rate).
+- node_image_to_command: node-internal, image received -> that command published (same, less DDS).
+- embed: node-internal, the encoder thread's time per frame (crop, resize, ViT); embed_cpu: that thread's CPU
+  time per frame, about what embed takes on an otherwise idle core (this machine is shared: see load_average).
+Prints one JSON line.
+"""
+import argparse
+import json
+import os
+import random
+import sys
+import tempfile
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(REPO), str(REPO / "tests")]
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 101)))
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+from safetensors.torch import save_file  # noqa: E402
+from std_msgs.msg import Float64MultiArray, String  # noqa: E402
+
+from learner.encoder import DEFAULT_CONFIG, build_random  # noqa: E402
+from learner.vit import VIT_CONFIGS  # noqa: E402
+from policy_fixtures import make_bundle  # noqa: E402
+from policy_probe import Probe, start_policy_node, start_standin, stop  # noqa: E402
+
+
+def random_encoder_file(name: str, directory: Path) -> str:
+    """A random-weight encoder of a named configuration, as a checkpoint with its side-car JSON."""
+    config = VIT_CONFIGS[name]
+    path = directory / f"{name}.safetensors"
+    save_file({k: v.contiguous() for k, v in build_random(config).state_dict().items()}, str(path))
+    path.with_suffix(".json").write_text(json.dumps({"vit_config": asdict(config)}))
+    return str(path)
+
+
+def stats(values) -> dict:
+    if not values:
+        return {"p50": None, "p99": None, "n": 0}
+    p50, p99 = np.percentile(values, [50, 99])
+    return {"p50": round(float(p50), 2), "p99": round(float(p99), 2), "n": len(values)}
+
+
+def measure(bundle: Path, workdir: Path, seconds: float, rate: float, precision: str) -> dict:
+    probe = Probe()
+    received_ns: list[int] = []
+    probe.node.create_subscription(Float64MultiArray, "/forward_position_controller/commands",
+                                   lambda msg: received_ns.append(time.time_ns()), 1000)
+    traces = probe.record(String, "/policy/trace")
+    standin = start_standin(workdir / "standin.log")
+    policy = start_policy_node(bundle, workdir / "policy.log", "trace:=true", f"rate_hz:={rate}",
+                               f"precision:={precision}", "status_rate_hz:=2.0")
+    try:
+        if not probe.spin_until(lambda: probe.status.get("state") == "running", timeout=180):
+            raise RuntimeError(f"policy node did not start:\n{(workdir / 'policy.log').read_text()}")
+        probe.spin_for(2.0)  # warm-up
+        first = len(traces)
+        probe.spin_for(seconds)
+        window = [json.loads(m.data) for _, m in traces[first:]]
+        status = probe.status
+    finally:
+        probe.close()
+        stop(policy), stop(standin)
+    end_to_end = [(received_ns[t["command"] - 1] - t["image_stamp_ns"]) / 1e6 for t in window
+                  if t["command"] <= len(received_ns)]
+    return {"end_to_end_ms": stats(end_to_end), "node_image_to_command_ms": stats([t["image_to_command_ms"]
+                                                                                    for t in window]),
+            "embed_ms": status["inference_ms"]["embed"], "embed_cpu_ms": status["inference_ms"]["embed_cpu"],
+            "policy_ms": status["inference_ms"]["policy"], "images_used_per_s": round(len(window) / seconds, 1),
+            "rate_hz": status["rate_hz"], "frames_skipped": status["frames_skipped"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=15.0, help="measuring time per encoder")
+    parser.add_argument("--rate", type=float, default=0.0, help="command rate; 0: the bundle's (60 Hz)")
+    parser.add_argument("--precision", default="auto", help="encoder precision: auto, fp32, bf16")
+    parser.add_argument("--encoders", nargs="+", default=[DEFAULT_CONFIG, "vit_small_patch16_224"])
+    args = parser.parse_args()
+    results = {"bench": "policy_latency", "camera": "640x480 bgr8 30 Hz", "precision": args.precision,
+               "cpus": os.cpu_count(), "load_average_1min": round(os.getloadavg()[0], 1)}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.encoders:
+            workdir = Path(tmp) / name
+            workdir.mkdir()
+            source = "random" if name == DEFAULT_CONFIG else random_encoder_file(name, workdir)
+            bundle = make_bundle(workdir, encoder_source=source)
+            results[name] = measure(bundle, workdir, args.seconds, args.rate, args.precision)
+    results["load_average_1min_after"] = round(os.getloadavg()[0], 1)
+    print(json.dumps(results))
+
+
+if __name__ == "__main__":
+    main()
