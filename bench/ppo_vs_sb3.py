@@ -120,7 +120,7 @@ def run_precontrol(args) -> dict:
     train(cfg, dataclasses.replace(PPOConfig(), learning_rate=args.learning_rate))
     evals = [{"env_steps": r["global_step"], "success_rate": r["eval/success_rate"],
               "train_seconds": round(r["time/train_seconds"], 1)}
-             for r in read_metrics(run_dir / "metrics.jsonl") if "eval/success_rate" in r]
+             for r in read_metrics(run_dir / "metrics.jsonl") if r["eval/success_rate"] is not None]
     reached = next((e for e in evals if e["success_rate"] >= args.target), None)
     return {"reached": reached is not None, **(reached or evals[-1]), "evals": evals}
 

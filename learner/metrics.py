@@ -13,8 +13,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 class MetricsLog:
     """Appends one row per iteration to `metrics.jsonl` and `metrics.csv` in a run directory.
 
-    The CSV's columns are fixed by its first row (or by the header of an existing file, when a run resumes);
-    a later row lacking a column leaves it empty.
+    The CSV's columns are fixed by its first row (or by the header of an existing file, when a run resumes), so
+    every row should carry the same keys.
     """
 
     def __init__(self, run_dir: Path):
@@ -26,6 +26,8 @@ class MetricsLog:
                 self.columns = next(csv.reader(f))
 
     def write(self, row: dict[str, float]) -> None:
+        """Append `row`; NaN (a figure not measured this iteration) is written as JSON null / an empty cell."""
+        row = {key: None if isinstance(value, float) and math.isnan(value) else value for key, value in row.items()}
         with self.jsonl_path.open("a") as f:
             f.write(json.dumps(row) + "\n")
         new_file = self.columns is None
@@ -49,7 +51,7 @@ def plot_learning_curve(rows: list[dict], png_path: Path, title: str) -> None:
     steps = [r["global_step"] for r in rows]
 
     def series(key):
-        points = [(s, r[key]) for s, r in zip(steps, rows) if key in r and not math.isnan(r[key])]
+        points = [(s, r[key]) for s, r in zip(steps, rows) if r.get(key) is not None]
         return [p[0] for p in points], [p[1] for p in points]
 
     ax_success.plot(*series("charts/success_rate"), label="training episodes")

@@ -248,8 +248,10 @@ def _train_loop(cfg: TrainConfig, ppo: PPO, env, to_policy_obs: PolicyObservatio
 
         row = {"global_step": state["global_step"], "iteration": state["iteration"], **episodes.means(), **losses,
                "charts/SPS": steps_per_iteration / elapsed, "time/rollout_seconds": collected - started,
-               "time/update_seconds": elapsed - (collected - started), "time/train_seconds": state["train_seconds"]}
-        if cfg.eval_every and state["iteration"] % cfg.eval_every == 0:
+               "time/update_seconds": elapsed - (collected - started), "time/train_seconds": state["train_seconds"],
+               "eval/success_rate": float("nan"), "eval/episodic_return": float("nan")}
+        evaluated = bool(cfg.eval_every) and state["iteration"] % cfg.eval_every == 0
+        if evaluated:
             result = _evaluate(cfg, ppo, to_policy_obs, make_env, image_size)
             row["eval/success_rate"], row["eval/episodic_return"] = result.success_rate, result.mean_return
             reached_target = cfg.target_success > 0 and result.success_rate >= cfg.target_success
@@ -257,7 +259,7 @@ def _train_loop(cfg: TrainConfig, ppo: PPO, env, to_policy_obs: PolicyObservatio
         mean_sps = state["global_step"] / state["train_seconds"]
         print(progress_line(state["iteration"], cfg.num_iterations, state["global_step"],
                             cfg.num_iterations * steps_per_iteration, mean_sps, row)
-              + (f" | eval {row['eval/success_rate']:.2f}" if "eval/success_rate" in row else ""), flush=True)
+              + (f" | eval {row['eval/success_rate']:.2f}" if evaluated else ""), flush=True)
         if state["iteration"] % cfg.checkpoint_every == 0 or state["iteration"] == cfg.num_iterations or reached_target:
             save(state["iteration"])
             plot_learning_curve(read_metrics(log.jsonl_path), run_dir / "learning_curve.png", cfg.task)
@@ -301,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for cls, group_name in ((TrainConfig, "training"), (PPOConfig, "PPO")):
         group = parser.add_argument_group(group_name)
-        docs = field_docs(cls)
+        docs = {name: doc.replace("%", "%%") for name, doc in field_docs(cls).items()}  # argparse %-formats help
         for field in dataclasses.fields(cls):
             if cls is PPOConfig and field.name in DERIVED_PPO_FIELDS:
                 continue

@@ -30,10 +30,11 @@ def test_trainer_runs_frankareach_and_writes_its_records(tmp_path, capsys):
     assert [r["iteration"] for r in rows] == [1, 2]
     for key in REQUIRED_METRICS:
         assert key in rows[0], key
-    assert "eval/success_rate" in rows[1] and "eval/success_rate" not in rows[0]
+    assert rows[0]["eval/success_rate"] is None and 0.0 <= rows[1]["eval/success_rate"] <= 1.0
     with (run_dir / "metrics.csv").open() as f:
         csv_rows = list(csv.DictReader(f))
     assert len(csv_rows) == 2 and float(csv_rows[1]["global_step"]) == 64
+    assert csv_rows[0]["eval/success_rate"] == "" and float(csv_rows[1]["eval/success_rate"]) >= 0.0
 
     assert (run_dir / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((run_dir / "eval.json").read_text())["final (deterministic)"]
