@@ -4,7 +4,7 @@ FrankaReach wrist frames are embedded by each encoder; a ridge regressor maps em
 frame), goal - hand (what the camera sees) and hand position (the camera's own pose, seen as the table's), fitted on a train split of episodes and scored on held-out
 episodes (each reset draws a new goal, so no goal appears in both splits). Raw pixels give a reference.
 
-    python -m learner.probe [--encoders default,random] [--episodes 800] [--out runs/probe]
+    python -m learner.probe [--encoders default,random] [--episodes 800] [--out runs/probe] [--frames F.npz]
 Prints a table and one JSON line; writes probe.json and probe.png (predicted vs true, test split) to --out.
 """
 import argparse
@@ -70,6 +70,24 @@ def collect_frames(cfg: ProbeConfig, image_size: int) -> dict[str, np.ndarray]:
     return out
 
 
+def load_or_collect(cfg: ProbeConfig, image_size: int, cache: Path | None) -> dict[str, np.ndarray]:
+    """collect_frames, or its earlier result from cache (an .npz written by a run with the same configuration)."""
+    stamp = json.dumps(dict(asdict(cfg), image_size=image_size), sort_keys=True)
+    if cache is not None and cache.is_file():
+        with np.load(cache, allow_pickle=False) as f:
+            if str(f["config"]) != stamp:
+                raise ValueError(f"{cache} holds frames of another probe configuration: {f['config']} vs {stamp}")
+            return {k: f[k] for k in f.files if k != "config"}
+    start = time.perf_counter()
+    data = collect_frames(cfg, image_size)
+    print(f"[probe] {len(data['images'])} frames of {cfg.episodes} episodes in {time.perf_counter() - start:.0f} s",
+          flush=True)
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(cache, config=np.array(stamp), **data)
+    return data
+
+
 def ridge_fit_predict(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, lam: float) -> np.ndarray:
     """Ridge regression on standardised features (dual form: n x n, so pixel features stay cheap).
 
@@ -131,6 +149,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--encoders", default="default,random", help="load_encoder sources, comma-separated")
     parser.add_argument("--precision", default="auto")
     parser.add_argument("--out", default="runs/probe")
+    parser.add_argument("--frames", default="", help="an .npz cache of the collected frames (read if present)")
+    parser.add_argument("--collect-only", action="store_true", help="collect (and cache) the frames, then stop")
     for name, field in ProbeConfig.__dataclass_fields__.items():
         parser.add_argument("--" + name.replace("_", "-"), dest=name, type=type(field.default), default=field.default)
     args = parser.parse_args(argv)
@@ -139,10 +159,10 @@ def main(argv: list[str] | None = None) -> None:
     sizes = {e.image_size for e in encoders.values()}
     if len(sizes) != 1:
         raise ValueError(f"the encoders take different image sizes {sorted(sizes)}; probe them separately")
-    start = time.perf_counter()
-    data = collect_frames(cfg, sizes.pop())
-    print(f"[probe] {len(data['images'])} frames of {cfg.episodes} episodes in {time.perf_counter() - start:.0f} s",
-          flush=True)
+    if args.collect_only:
+        load_or_collect(cfg, sizes.pop(), Path(args.frames) if args.frames else None)
+        return
+    data = load_or_collect(cfg, sizes.pop(), Path(args.frames) if args.frames else None)
     rng = np.random.default_rng(cfg.seed)
     episodes = np.unique(data["episode"])
     test = np.isin(data["episode"], rng.choice(episodes, int(len(episodes) * cfg.test_fraction), replace=False))

@@ -132,3 +132,12 @@ def test_pretrain_checkpoints_resume_and_export(tmp_path):
     ref = load_encoder(run / "checkpoint.safetensors", config=enc.config, precision="fp32").encode(images)
     ours = enc.encode(images)
     assert np.linalg.norm(ours - ref) < 1e-2 * np.linalg.norm(ref)  # fp16 export vs fp32 weights
+
+
+def test_time_budget_ends_the_schedule(tmp_path):
+    write_images(tmp_path / "data", 12)
+    main(["--data", str(tmp_path / "data"), "--out", str(tmp_path / "run"), "--encoder", "vit_tiny_patch16_64",
+          "--decoder-embed-dim", "32", "--decoder-depth", "1", "--decoder-num-heads", "2", "--epochs", "50",
+          "--batch-size", "4", "--holdout", "2", "--time-budget-minutes", "1e-4", "--bank-size", "64"])
+    manifest = json.loads((tmp_path / "run" / "encoder.json").read_text())
+    assert manifest["finished"] and 1 <= manifest["steps"] < manifest["total_steps"] == 50 * (22 // 4)

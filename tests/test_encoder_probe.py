@@ -1,0 +1,20 @@
+"""The probe's regression: ridge in dual form recovers linear maps and R^2 scores them."""
+import numpy as np
+
+from learner.probe import r2, ridge_fit_predict
+
+
+def test_ridge_recovers_a_linear_map_and_r2_scores_it():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(300, 40))
+    w = rng.normal(size=(40, 3))
+    y = x @ w + 0.01 * rng.normal(size=(300, 3)) + 5.0
+    pred = ridge_fit_predict(x[:200], y[:200], x[200:], lam=1e-6)
+    assert r2(y[200:], pred) > 0.999
+    assert abs(r2(y[200:], np.broadcast_to(y[200:].mean(0), (100, 3)))) < 1e-9  # the mean scores 0
+    # more features than samples (the raw-pixel reference): still fits, strong ridge shrinks to the mean
+    wide = rng.normal(size=(50, 500))
+    target = wide[:, :1] * 2.0
+    assert r2(target[40:], ridge_fit_predict(wide[:40], target[:40], wide[40:], lam=1e-8)) < 1.0
+    shrunk = ridge_fit_predict(wide[:40], target[:40], wide[40:], lam=1e6)
+    np.testing.assert_allclose(shrunk, np.broadcast_to(target[:40].mean(0), shrunk.shape), atol=1e-3)
