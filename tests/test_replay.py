@@ -115,9 +115,10 @@ def resume_service(tmp_path: Path, player: subprocess.Popen):
 
 
 def play_and_listen(tmp_path: Path, bag: Path, listen: list[str], play_args: list[str], played=None,
-                    paused_for: float = 0.3, resume=sigusr1, stop_after: float | None = None) -> list:
+                    paused_for: float = 1.0, resume=sigusr1, stop_after: float | None = None) -> list:
     """Play paused until the listener has discovered the player on every topic in `played` (default: all it
-    listens to), then resume with SIGUSR1 after `paused_for` s; returns the listener's lines, with a
+    listens to), then resume with SIGUSR1 after `paused_for` s (the player's side of the match can come later
+    than the listener's: a message published before it is lost); returns the listener's lines, with a
     ["resumed", time, None] line added (the resume call's start). Discovery on a loaded machine can take
     seconds, so no fixed delay. `stop_after`: SIGINT the player that long after resuming (for --loop)."""
     env = ros_env(tmp_path)
