@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from mcap_ros2._dynamic import generate_dynamic
+from mcap_ros2.decoder import DecoderFactory
 from PIL import Image as PILImage
 
 from bag.reader import BagReader, RecordedMessage
@@ -30,12 +30,18 @@ class Decoder:
     does not decode is logged, counted in `malformed` and given as None."""
 
     def __init__(self, reader: BagReader):
-        self._texts = reader.schema_texts()
+        self._schemas = {schema.name: schema for f in reader.files for schema in f.schemas.values()}
+        self._factory = DecoderFactory()
+        self._decoders: dict[str, Callable[[bytes], object]] = {}
         self.malformed = 0
 
-    @functools.cache
     def _decode_fn(self, type_name: str) -> Callable[[bytes], object]:
-        return generate_dynamic(type_name, self._texts[type_name])[type_name]
+        if type_name not in self._decoders:
+            decode = self._factory.decoder_for("cdr", self._schemas[type_name])
+            if decode is None:
+                raise ValueError(f"{type_name}: schema encoding {self._schemas[type_name].encoding!r} is not ros2msg")
+            self._decoders[type_name] = decode
+        return self._decoders[type_name]
 
     def __call__(self, m: RecordedMessage):
         try:
