@@ -100,7 +100,8 @@ class McapFileReader:
         return Topic(name=channel.topic, type=schema.name if schema else "",
                      offered_qos_profiles=channel.metadata.get("offered_qos_profiles", ""),
                      type_hash=channel.metadata.get("topic_type_hash", ""),
-                     serialization_format=channel.message_encoding)
+                     serialization_format=channel.message_encoding,
+                     schema_encoding=schema.encoding if schema else "ros2msg")
 
     def message_counts(self) -> dict[str, int]:
         if self.complete and self.summary.statistics:

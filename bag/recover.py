@@ -31,7 +31,8 @@ def recover(src: str | Path, dst: str | Path, config: WriterConfig = WriterConfi
             schema = schemas[channel.schema_id]
             schema_text[schema.name] = schema.data.decode()
             out.add_topic(Topic(channel.topic, schema.name, channel.metadata.get("offered_qos_profiles", ""),
-                                channel.metadata.get("topic_type_hash", ""), channel.message_encoding))
+                                channel.metadata.get("topic_type_hash", ""), channel.message_encoding,
+                                schema.encoding))
             out.write(channel.topic, record.data, record.log_time, record.publish_time)
     out.close()
     return out.stats.message_count

@@ -43,6 +43,8 @@ class Topic:
     type_hash: str = ""
     """RIHS01_... type description hash, as discovery reports it; '' when unknown."""
     serialization_format: str = "cdr"
+    schema_encoding: str = "ros2msg"
+    """How the type's schema text is written: 'ros2msg' (ours) or 'ros2idl' (some files of other tools)."""
 
 
 @dataclass
@@ -142,7 +144,7 @@ class McapFile:
             return
         if topic.type not in self._schemas:
             self._schemas[topic.type] = self._mcap.register_schema(
-                name=topic.type, encoding="ros2msg", data=self._schema_text(topic.type).encode())
+                name=topic.type, encoding=topic.schema_encoding, data=self._schema_text(topic.type).encode())
         metadata = {"offered_qos_profiles": topic.offered_qos_profiles, "topic_type_hash": topic.type_hash}
         self._channels[topic.name] = self._mcap.register_channel(
             topic=topic.name, message_encoding=topic.serialization_format,
