@@ -209,7 +209,8 @@ class PolicyNode(PrecontrolNode):
             f"commanding {list(self.command_joints)} at {self.rate_hz:.1f} Hz on "
             f"{self.resolve_topic_name(cfg.shadow_topic if cfg.dry_run else cfg.command_topic)} ({cfg.output}"
             f"{', DRY RUN' if cfg.dry_run else ''}); per-step limit {np.round(lim.max_step, 5).tolist()}, "
-            f"positions {np.round(lim.lower, 3).tolist()} .. {np.round(lim.upper, 3).tolist()}")
+            f"positions {np.round(lim.lower, 3).tolist()} .. {np.round(lim.upper, 3).tolist()}, tracking error "
+            f"{lim.max_tracking_error}, timeouts: camera {cfg.image_timeout} s, joints {cfg.joint_timeout} s")
 
         self.embedded: Embedded | None = None  # replaced whole by the encoder thread, read by the timer
         self.used_sequence = -1

@@ -83,8 +83,8 @@ class SafetyFilter:
     """desired target -> command within the limits; counts how often each limit changed the command.
 
     Order: tracking error around the measured position, position limits, acceleration, velocity, braking (near
-    a position limit the step shrinks so that the acceleration limit can still stop the joint at the limit),
-    and a final position clamp. Steps go from the previous command towards the clamped target, so a robot that
+    the edge of the allowed window, position limits and tracking error together, the step shrinks so that the
+    acceleration limit can still stop the joint there), and a final clamp to the window. Steps go from the previous command towards the clamped target, so a robot that
     starts outside the (margin-shrunk) limits is walked back at the velocity limit, never jumped.
     """
 
@@ -103,9 +103,13 @@ class SafetyFilter:
         if self.previous is None:
             raise RuntimeError("SafetyFilter.start() must be called before the first command")
         lim, previous = self.limits, self.previous
+        # The allowed window: the position limits, narrowed to the tracking error around the measured position
+        # (never empty: a robot outside its limits gets the nearest limit).
+        low = np.clip(measured - lim.max_tracking_error, lim.lower, lim.upper)
+        high = np.clip(measured + lim.max_tracking_error, lim.lower, lim.upper)
         target = np.clip(desired, measured - lim.max_tracking_error, measured + lim.max_tracking_error)
         self._count("tracking", target, desired)
-        clamped = np.clip(target, lim.lower, lim.upper)
+        clamped = np.clip(target, low, high)
         self._count("position", clamped, target)
         wanted = clamped - previous
         step = np.clip(wanted, self.previous_step - lim.max_step_change, self.previous_step + lim.max_step_change)
@@ -113,12 +117,13 @@ class SafetyFilter:
         limited = np.clip(step, -lim.max_step, lim.max_step)
         self._count("velocity", limited, step)
         if np.all(np.isfinite(lim.max_step_change)):
-            braked = np.clip(limited, -max_braking_step(previous - lim.lower, lim.max_step_change),
-                             max_braking_step(lim.upper - previous, lim.max_step_change))
+            braked = np.clip(limited, -max_braking_step(previous - low, lim.max_step_change),
+                             max_braking_step(high - previous, lim.max_step_change))
             self._count("braking", braked, limited)
             limited = braked
-        # The hard position limit has the last word (never further out than the previous command was).
-        command = np.clip(previous + limited, np.minimum(lim.lower, previous), np.maximum(lim.upper, previous))
+        # The window has the last word (never further out than the previous command was), even where that
+        # takes more than the acceleration limit: the window moved (the measured position jumped).
+        command = np.clip(previous + limited, np.minimum(low, previous), np.maximum(high, previous))
         self.previous, self.previous_step = command, command - previous
         return command
 

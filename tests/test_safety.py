@@ -55,9 +55,11 @@ def test_filter_limits_acceleration_and_tracking_error():
     c1 = f(np.array([1.0, 0.0]), measured=np.zeros(2))
     c2 = f(np.array([1.0, 0.0]), measured=np.zeros(2))
     assert c1[0] == pytest.approx(0.0008) and c2[0] == pytest.approx(0.0024)  # step grows by <= 0.0008
+    trace = [c1[0], c2[0]]
     for _ in range(100):
-        c = f(np.array([1.0, 0.0]), measured=np.zeros(2))  # the robot does not follow
-    assert c[0] == pytest.approx(0.02)  # held within the tracking error of the measured position
+        trace.append(f(np.array([1.0, 0.0]), measured=np.zeros(2))[0])  # the robot does not follow
+    assert max(trace) <= 0.02 + 1e-12 and trace[-1] == pytest.approx(0.02)  # never past the tracking window
+    assert np.max(np.abs(np.diff(np.diff([0.0, 0.0] + trace)))) <= 0.0008 + 1e-12  # and braked into it
     assert f.hits["acceleration"] > 0 and f.hits["tracking"] > 0
 
 
