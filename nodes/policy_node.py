@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 from builtin_interfaces.msg import Duration
-from rclpy.qos import QoSProfile, qos_profile_sensor_data
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Bool, Float64MultiArray, String
 from std_srvs.srv import Trigger
@@ -40,8 +40,11 @@ OUTPUTS = ("forward_command", "joint_trajectory")
 ENCODINGS = ("rgb8", "bgr8")
 ENCODER_NICENESS = 3
 """How much nicer (lower CPU priority) the encoder thread is than the command thread (Linux)."""
-# Commands and e-stops must arrive; a reliable reader also matches best-effort e-stop writers' reliable peers.
+# Commands must arrive: reliable (readers of either reliability match a reliable writer).
 RELIABLE = QoSProfile(depth=10)
+# An e-stop reader that fails to match its writer is the worst case: best effort matches writers of either
+# reliability and durability (a latched transient-local e-stop included).
+ESTOP_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
 @dataclass
@@ -228,7 +231,8 @@ class PolicyNode(PrecontrolNode):
         self.trace_publisher = self.create_publisher(String, "~/trace", QoSProfile(depth=100)) if cfg.trace else None
         self.subscribe(Image, cfg.image_topic, self.on_image, qos_profile_sensor_data)
         self.subscribe(JointState, cfg.joint_states_topic, self.on_joint_state, qos_profile_sensor_data)
-        self.subscribe(Bool, cfg.estop_topic, self.on_estop, RELIABLE)
+        self.subscribe(Bool, cfg.estop_topic, self.on_estop, ESTOP_QOS)
+        self.estop_topic = self.resolve_topic_name(cfg.estop_topic)
         self.create_service(Trigger, "~/estop", self.on_estop_service)
         self.create_service(Trigger, "~/reset", self.on_reset_service)
         self.create_timer(1.0 / self.rate_hz, self.on_tick_guarded)
@@ -338,6 +342,9 @@ class PolicyNode(PrecontrolNode):
             line = f"state {tick.state}" + (f": {tick.reason}" if tick.reason else "")
             if tick.state in (RUNNING, WAITING):  # rclpy wants one severity per call site
                 self.get_logger().info(line)
+                if tick.state == RUNNING and not self.count_publishers(self.estop_topic):
+                    self.get_logger().warning(f"nothing publishes {self.estop_topic}: the e-stop input is not "
+                                              "connected (the ~/estop service still works)")
             else:
                 self.get_logger().warning(line + (" (holding the measured position)" if tick.command is not None
                                                   else " (no measured position to hold yet: sending nothing)"))
@@ -376,6 +383,7 @@ class PolicyNode(PrecontrolNode):
             "rate_hz": self.rate_hz, "command_joints": list(self.command_joints),
             "image_age_s": age(None if self.embedded is None else self.embedded.received), "joint_age_s": age(self.joint_time),
             "estop_input": commander.gate.estop_input, "estop_latched": commander.gate.estop_reason is not None,
+            "estop_publishers": self.count_publishers(self.estop_topic),
             # embed_cpu: the encoder thread's own CPU time, what embed would be on an otherwise idle core.
             "inference_ms": {"embed": percentiles(self.embed_ms), "embed_cpu": percentiles(self.embed_cpu_ms),
                              "policy": percentiles(self.act_ms)},

@@ -118,6 +118,7 @@ def test_commands_rate_order_limits_hold_and_estop(graph):
     assert np.max(np.abs(moving[-1] - moving[0])) > 1e-4, "no motion after the camera came back"
 
     # --- e-stop: latches through the input going false, until an explicit reset
+    assert probe.status["estop_publishers"] == 1  # this probe
     probe.estop.publish(Bool(data=True))
     assert probe.spin_until(lambda: probe.status.get("state") == "estopped", timeout=2)
     assert not probe.call(Trigger, "/policy/reset", Trigger.Request()).success  # input still active
