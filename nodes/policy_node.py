@@ -401,7 +401,11 @@ class PolicyNode(PrecontrolNode):
 
 
 def main() -> None:
-    sys.exit(run_node(PolicyNode))
+    try:
+        sys.exit(run_node(PolicyNode))
+    except (ValueError, FileNotFoundError) as error:  # a bad bundle or parameter: say which, no traceback
+        print(f"policy node: {error}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -100,3 +100,21 @@ def test_dry_run_refusals_and_remapping(graph):
     publishers = probe.node.get_publishers_info_by_topic("/forward_position_controller/commands")
     assert [p.node_name for p in publishers] == ["policy"]
     assert "refusing camera images with encoding 'mono8'" in (tmp / "dry.log").read_text()
+
+
+def test_refuses_to_start_on_an_altered_bundle_or_bad_parameters(graph, tmp_path):
+    probe, tmp = graph
+    altered = tmp_path / "altered"
+    altered.mkdir()
+    for f in (tmp / "ok" / "bundle").iterdir():
+        (altered / f.name).write_bytes(f.read_bytes())
+    (altered / "bundle.json").write_text((altered / "bundle.json").read_text().replace('"velocity_scale": 0.1',
+                                                                                     '"velocity_scale": 1.0'))
+    node = start_policy_node(altered, tmp_path / "altered.log")
+    assert node.wait(timeout=120) == 2
+    log = (tmp_path / "altered.log").read_text()
+    assert "refusing policy bundle" in log and "bundle.json does not match its sha256" in log
+    assert "Traceback" not in log
+    node = start_policy_node(tmp / "ok" / "bundle", tmp_path / "joints.log", "command_joints:=[panda_joint1, wrist]")
+    assert node.wait(timeout=120) == 2
+    assert "command_joints ['wrist'] are not joints of the policy" in (tmp_path / "joints.log").read_text()
