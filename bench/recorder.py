@@ -155,6 +155,8 @@ def run(args, reliability: str, workdir: Path, receiver: str) -> dict:
               "publisher_late_ticks": published["late_ticks"], "publish_wall_s": round(published["wall_s"], 2),
               "receiver_cpu_percent": round(100 * cpu / wall, 1)}
     if receiver == "recorder":
+        closing = [line for line in log_path.read_text(errors="replace").splitlines() if "closed " in line]
+        result["recorder_reported_lost"] = int(closing[-1].split(" lost")[0].rsplit(" ", 1)[-1])
         size_mb = sum(p.stat().st_size for p in bag_dir.glob("*.mcap")) / 1e6
         payload_mb = published["counts"]["/camera0/image"] * args.streams * args.size * args.size * 3 / 1e6
         result.update(file_mb=round(size_mb, 2), image_payload_mb=round(payload_mb, 2),

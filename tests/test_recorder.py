@@ -159,6 +159,12 @@ def test_every_message_recorded_equal_to_what_was_published(recorded):
     assert [m.data for m, _ in msgs["/latched"]] == [f"latched-{i}" for i in range(5)]
     times = [t for _, t in msgs["/joint_states"]]
     assert times == sorted(times) and before < times[0] and times[-1] < after
+    # Nothing was lost, and the recorder's sequence-gap count agrees (its closing line names each topic with
+    # a non-zero count).
+    closing = [line for line in (bag_dir.parent / "recorder.log").read_text().splitlines() if "closed " in line]
+    assert "lost (sequence gaps)" in closing[0]
+    assert not any(f", {topic}: " in closing[0] for topic in ("/camera/image", "/joint_states", "/commands",
+                                                                "/actions", "/latched", "/weights"))
 
 
 def test_file_is_structured_like_rosbag2(recorded):
