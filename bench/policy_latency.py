@@ -57,9 +57,9 @@ def stats(values) -> dict:
 
 def measure(bundle: Path, workdir: Path, seconds: float, rate: float, precision: str) -> dict:
     probe = Probe()
-    received_ns: list[int] = []
+    received_ns: dict[int, int] = {}  # command number (layout.data_offset with trace:=true) -> receive time
     probe.node.create_subscription(Float64MultiArray, "/forward_position_controller/commands",
-                                   lambda msg: received_ns.append(time.time_ns()), 1000)
+                                   lambda msg: received_ns.setdefault(msg.layout.data_offset, time.time_ns()), 1000)
     traces = probe.record(String, "/policy/trace")
     standin = start_standin(workdir / "standin.log")
     policy = start_policy_node(bundle, workdir / "policy.log", "trace:=true", f"rate_hz:={rate}",
@@ -75,8 +75,8 @@ def measure(bundle: Path, workdir: Path, seconds: float, rate: float, precision:
     finally:
         probe.close()
         stop(policy), stop(standin)
-    end_to_end = [(received_ns[t["command"] - 1] - t["image_stamp_ns"]) / 1e6 for t in window
-                  if t["command"] <= len(received_ns)]
+    end_to_end = [(received_ns[t["command"]] - t["image_stamp_ns"]) / 1e6 for t in window
+                  if t["command"] in received_ns]
     return {"end_to_end_ms": stats(end_to_end), "node_image_to_command_ms": stats([t["image_to_command_ms"]
                                                                                     for t in window]),
             "embed_ms": status["inference_ms"]["embed"], "embed_cpu_ms": status["inference_ms"]["embed_cpu"],

@@ -104,7 +104,8 @@ class PolicyNodeConfig:
     torch_threads: int = 1
     """Torch CPU threads for inference."""
     trace: bool = False
-    """Publish ~/trace (JSON per command: the image stamp it used), for bench/policy_latency.py."""
+    """Publish ~/trace (JSON per first command from each image: its number and the image stamp), for
+    bench/policy_latency.py; Float64MultiArray commands then carry their number in layout.data_offset."""
 
 
 @dataclass(frozen=True)
@@ -194,6 +195,8 @@ class PolicyNode(PrecontrolNode):
         cfg = self.config
         if not cfg.bundle:
             raise ValueError("parameter 'bundle' is required: the directory written by python -m learner.bundle export")
+        if cfg.status_rate_hz <= 0:
+            raise ValueError(f"parameter 'status_rate_hz' must be positive, got {cfg.status_rate_hz}")
         if cfg.output not in OUTPUTS:
             raise ValueError(f"parameter 'output' must be one of {OUTPUTS}, got {cfg.output!r}")
         torch.set_num_threads(cfg.torch_threads)
@@ -354,8 +357,12 @@ class PolicyNode(PrecontrolNode):
         if not np.all(np.isfinite(tick.command)):  # cannot happen past SafeCommander; never publish one anyway
             self.counts["non_finite_blocked"] += 1
             return
-        self.command_publisher.publish(self.command_message(tick.command))
         self.counts["commands"] += 1
+        message = self.command_message(tick.command)
+        if self.trace_publisher is not None and self.config.output == "forward_command":
+            # Names the command for ~/trace readers; forward_command_controller ignores the layout.
+            message.layout.data_offset = self.counts["commands"] % 2**32
+        self.command_publisher.publish(message)
         if tick.state == RUNNING and embedded.sequence != self.used_sequence:
             self.used_sequence = embedded.sequence
             if self.trace_publisher is not None:  # the first command computed from this image
