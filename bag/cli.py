@@ -34,6 +34,8 @@ def main(argv=None) -> int:
                    help="wait paused; resume with the /player/resume service (std_srvs/Trigger) or SIGUSR1")
     p.add_argument("--clock", type=float, default=0.0, metavar="HZ", help="publish /clock at HZ (0: no /clock)")
     p.add_argument("-d", "--delay", type=float, default=0.0, help="seconds to wait before the first message")
+    p.add_argument("--qos-profile-overrides-path", type=Path, metavar="YAML",
+                   help="topic -> QoS fields to play with instead of the recorded ones, as for ros2 bag play")
 
     p = sub.add_parser("recover", help="rewrite a file (or bag directory) cut short by SIGKILL as whole, with summary")
     p.add_argument("input", help=".mcap file or bag directory")
@@ -54,11 +56,15 @@ def main(argv=None) -> int:
     elif args.command == "play":
         if args.rate <= 0:
             parser.error("--rate must be positive")
+        import yaml
+
         from bag.play import PlayConfig, play
+        overrides = yaml.safe_load(args.qos_profile_overrides_path.read_text()) if args.qos_profile_overrides_path \
+            else {}
         n = play(args.bag, PlayConfig(rate=args.rate, loop=args.loop, topics=args.topics, exclude=args.exclude,
                                       remap=_remaps(args.remap), start_offset_s=args.start_offset,
                                       duration_s=args.duration, start_paused=args.start_paused,
-                                      clock_hz=args.clock, delay_s=args.delay))
+                                      clock_hz=args.clock, qos_overrides=overrides or {}, delay_s=args.delay))
         print(f"published {n} messages", file=sys.stderr)
     elif args.command == "recover":
         from bag.recover import recover, recover_bag

@@ -44,6 +44,9 @@ class PlayConfig:
     """Wait paused until resumed (service `~/resume` or SIGUSR1)."""
     clock_hz: float = 0.0
     """Publish bag time on /clock (rosgraph_msgs/Clock) at this rate; 0: no /clock."""
+    qos_overrides: dict[str, dict] = field(default_factory=dict)
+    """Recorded topic name -> QoS fields to use instead of the recorded ones (rosbag2's YAML names, e.g.
+    {"durability": "volatile", "depth": 5}), as `ros2 bag play --qos-profile-overrides-path` takes them."""
     delay_s: float = 0.0
     """Wait this long after creating the publishers, so that subscribers can match before the first message."""
     progress_period_s: float = 5.0
@@ -83,10 +86,15 @@ class BagClock:
         return max(0.0, (bag_ns - self.now()) / 1e9 / self.rate)
 
 
-def profile_for(offered_qos_profiles: str) -> QoSProfile:
-    """The recorded publisher's QoS (the first one's, as rosbag2 plays it); reliable/volatile if unrecorded."""
+def profile_for(offered_qos_profiles: str, overrides: dict | None = None) -> QoSProfile:
+    """The recorded publisher's QoS (the first one's, as rosbag2 plays it; reliable/volatile if unrecorded),
+    with `overrides` (rosbag2 YAML field names and values) put over it."""
     profiles = qos.load(offered_qos_profiles)
-    return qos.dict_to_profile(profiles[0]) if profiles else QoSProfile(depth=10)
+    if not profiles and not overrides:
+        return QoSProfile(depth=10)
+    base = profiles[0] if profiles else {"history": "keep_last", "depth": 10, "reliability": "reliable",
+                                         "durability": "volatile", "liveliness": "automatic"}
+    return qos.dict_to_profile({**base, **(overrides or {})})
 
 
 class Player(Node):
@@ -106,7 +114,8 @@ class Player(Node):
                 self.get_logger().warning(f"not playing {name}: type {topic.type} is not installed ({e})")
                 continue
             self.publishers_by_topic[name] = self.create_publisher(
-                msg_type, config.remap.get(name, name), profile_for(topic.offered_qos_profiles))
+                msg_type, config.remap.get(name, name),
+                profile_for(topic.offered_qos_profiles, config.qos_overrides.get(name)))
         self.clock_publisher = self.create_publisher(Clock, "/clock", 10) if config.clock_hz > 0 else None
         first, self.last_ns = self.reader.time_range()
         self.start_ns = first + int(config.start_offset_s * 1e9)

@@ -178,6 +178,17 @@ def test_topic_filter_remap_and_latched_qos(tmp_path, our_bag):
     assert [v for _, v in heard(lines, "/status")] == ["up"]
 
 
+def test_qos_override(tmp_path, our_bag):
+    # /status was recorded transient_local; played volatile it no longer matches a transient_local subscriber
+    # (test_topic_filter_remap_and_latched_qos shows that it does without the override).
+    overrides = tmp_path / "qos.yaml"
+    overrides.write_text("/status:\n  durability: volatile\n  depth: 5\n")
+    lines = play_and_listen(tmp_path, our_bag, ["/status", "/joint_states"],
+                            ["--topics", "/status", "/joint_states", "--qos-profile-overrides-path", str(overrides)])
+    assert heard(lines, "/status") == []
+    assert len(heard(lines, "/joint_states")) == N
+
+
 def test_clock_is_published_with_bag_time(tmp_path, our_bag):
     lines = play_and_listen(tmp_path, our_bag, ["/clock", "/joint_states"],
                             ["--clock", "50", "--topics", "/joint_states"])
