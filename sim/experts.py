@@ -28,6 +28,8 @@ LOST_GRIP_DISTANCE = 0.05
 """Cabinet: a hand this far from the handle while pulling has lost it."""
 POSITION_TOLERANCE = 0.01
 """Metres within which a phase's waypoint counts as reached."""
+PHASE_PATIENCE = 60
+"""Control steps after which a phase accepts a looser waypoint tolerance."""
 CLOSE_STEPS = 12
 """Control steps the fingers get to close before lifting or pulling."""
 
@@ -113,6 +115,12 @@ class Controller:
         self.phase_steps += 1
         return action
 
+    def arrived(self, distance: float) -> bool:
+        """Whether the current phase's waypoint counts as reached; a phase that has not got within
+        POSITION_TOLERANCE after PHASE_PATIENCE steps (the IK settled a little off) accepts twice that."""
+        limit = POSITION_TOLERANCE * (2 if self.phase_steps > PHASE_PATIENCE else 1)
+        return distance < limit
+
     def goto(self, phase: str) -> None:
         self.phase, self.phase_steps = phase, 0
 
@@ -179,11 +187,11 @@ class PickController(Controller):
             self.orientation = self.grasp_orientation()
         if self.phase == "hover":
             action, d = self.move(obj + [0, 0, HOVER_HEIGHT], self.orientation, hand_open=True)
-            if d < POSITION_TOLERANCE:
+            if self.arrived(d):
                 self.goto("descend")
         elif self.phase == "descend":
             action, d = self.move(obj, self.orientation, hand_open=True)
-            if d < POSITION_TOLERANCE:
+            if self.arrived(d):
                 self.goto("close")
         elif self.phase == "close":
             action, _ = self.move(obj, self.orientation, hand_open=False)
@@ -217,12 +225,12 @@ class CabinetController(Controller):
         handle = self.task.handle()
         if self.phase == "hover":
             action, d = self.move(handle - PRE_GRASP_DISTANCE * self.approach, self.orientation, hand_open=True)
-            if d < POSITION_TOLERANCE:
+            if self.arrived(d):
                 self.goto("advance")
         elif self.phase == "advance":
             # Aim a little past the bar's centre so that the finger pads cover all of it.
             action, d = self.move(handle + GRASP_OVERSHOOT * self.approach, self.orientation, hand_open=True)
-            if d < POSITION_TOLERANCE:
+            if self.arrived(d):
                 self.goto("close")
         elif self.phase == "close":
             action, _ = self.move(handle + GRASP_OVERSHOOT * self.approach, self.orientation, hand_open=False)
