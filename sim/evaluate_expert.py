@@ -34,6 +34,7 @@ def evaluate(task: str, episodes: int, num_envs: int = 8, seed: int = 0, progres
                       f"{rate:.0f} steps/s, ETA ~{left:.0f} s", flush=True)
                 last_print = time.time()
     finally:
+        expert.close()
         env.close()
     successes = successes[:episodes]
     return {"task": task, "episodes": len(successes), "success_rate": float(np.mean(successes)),

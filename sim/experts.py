@@ -258,6 +258,12 @@ class Expert:
         """Actions (N, A) float32 for the envs' current states (obs is accepted for the policy-like API)."""
         return np.stack([c.act() for c in self.controllers]).astype(np.float32)
 
+    def close(self) -> None:
+        """Frees the controllers' private IK worlds."""
+        for c in self.controllers:
+            c.ik.close()
+        self.controllers = []
+
 
 def make_expert(env: LocalVecEnv) -> Expert:
     return Expert(env)

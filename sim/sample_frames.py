@@ -31,6 +31,8 @@ def save_frames(task: str, out: Path, size: int, steps: list[int], seed: int = 0
             paths.append(path)
         return paths
     finally:
+        if expert:
+            expert.close()
         env.close()
 
 

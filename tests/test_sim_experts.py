@@ -8,8 +8,8 @@ from sim.experts import make_expert
 
 def run_one_episode(task, num_envs, seed):
     env = make_vec_env(EnvConfig(task=task, num_envs=num_envs, image_size=0, seed=seed))
+    expert = make_expert(env)
     try:
-        expert = make_expert(env)
         obs = env.reset()
         for _ in range(env.max_episode_length):
             actions = expert.act(obs)
@@ -19,6 +19,7 @@ def run_one_episode(task, num_envs, seed):
                 return info
         raise AssertionError("episodes did not end")
     finally:
+        expert.close()
         env.close()
 
 
