@@ -59,8 +59,11 @@ class PolicyNodeConfig:
     """"forward_command" (Float64MultiArray) or "joint_trajectory" (JointTrajectory, one point)."""
     command_topic: str = "/forward_position_controller/commands"
     """Where commands go (for joint_trajectory: e.g. /joint_trajectory_controller/joint_trajectory)."""
+    robot_joints: list[str] = field(default_factory=list)
+    """The robot's names for the policy's joints, in the bundle's order (e.g. fr3_joint1 .. for panda_joint1 ..);
+    empty: the robot uses the bundle's names. /joint_states, command_joints and commands use the robot's names."""
     command_joints: list[str] = field(default_factory=list)
-    """The controller's joints, in its order; each must be a bundle joint. Empty: the bundle's joints."""
+    """The controller's joints, in its order (robot names); each must be a policy joint. Empty: all of them."""
     rate_hz: float = 0.0
     """Command rate (a fixed-rate timer: never faster); 0: the bundle's control rate, 1/dt (60 Hz for PixMC).
     At another rate an action keeps its meaning as a target velocity (delta = speed x action x period)."""
@@ -202,7 +205,10 @@ class PolicyNode(PrecontrolNode):
         torch.set_num_threads(cfg.torch_threads)
         self.bundle = load_bundle(cfg.bundle, precision=cfg.precision, device=cfg.device)
         self.get_logger().info(self.bundle.summary())
-        joints = self.bundle.joint_names
+        joints = self.robot_joints = tuple(cfg.robot_joints) or self.bundle.joint_names
+        if len(joints) != len(self.bundle.joint_names) or len(set(joints)) != len(joints):
+            raise ValueError(f"parameter 'robot_joints' needs {len(self.bundle.joint_names)} distinct names, one per "
+                             f"policy joint {list(self.bundle.joint_names)}; got {list(joints)}")
         self.command_joints = tuple(cfg.command_joints) or joints
         unknown = [j for j in self.command_joints if j not in joints]
         if unknown:
@@ -247,7 +253,8 @@ class PolicyNode(PrecontrolNode):
         lower = bundle.observation.lower[self.command_index]
         upper = bundle.observation.upper[self.command_index]
         arm = set(bundle.meta["observation"].get("arm_joints", bundle.joint_names))
-        velocity = np.array([cfg.max_velocity if j in arm else cfg.hand_max_velocity for j in self.command_joints])
+        velocity = np.array([cfg.max_velocity if bundle.joint_names[i] in arm else cfg.hand_max_velocity
+                             for i in self.command_index])
         for name, values in (("joint_max_velocity", cfg.joint_max_velocity), ("lower_limits", cfg.lower_limits),
                              ("upper_limits", cfg.upper_limits)):
             if values and len(values) != n:
@@ -289,9 +296,9 @@ class PolicyNode(PrecontrolNode):
 
     def on_joint_state(self, msg: JointState) -> None:
         try:
-            position, velocity = joint_arrays(msg, list(self.bundle.joint_names))
+            position, velocity = joint_arrays(msg, list(self.robot_joints))  # -> the bundle's order
         except ValueError:
-            self.missing_joints = [j for j in self.bundle.joint_names if j not in msg.name]
+            self.missing_joints = [j for j in self.robot_joints if j not in msg.name]
             raise
         if not np.all(np.isfinite(position)) or (velocity is not None and not np.all(np.isfinite(velocity))):
             raise ValueError("joint state has non-finite positions or velocities")

@@ -1,7 +1,7 @@
 """The policy node's other safety paths, in real processes over real DDS: a policy that outputs NaN holds and
 never publishes a non-finite value; dry run publishes only to its shadow topic (here as JointTrajectory);
 other image encodings and joint states that lack the policy's joints are refused and reported; malformed
-messages are counted and the node keeps running; remapping works."""
+messages are counted and the node keeps running; remapping works; the robot's own joint names (robot_joints) map onto the policy's."""
 import json
 import math
 
@@ -14,10 +14,11 @@ from trajectory_msgs.msg import JointTrajectory
 
 from msgs_py.image import numpy_to_image
 from msgs_py.joints import joint_state_msg
-from policy_fixtures import FRANKA_JOINTS, make_bundle
+from policy_fixtures import make_bundle
 from policy_probe import Probe, start_policy_node, start_standin, stop
 
 ARM = [f"panda_joint{i}" for i in range(1, 8)]
+FR3_JOINTS = [f"fr3_joint{i}" for i in range(1, 8)] + ["fr3_finger_joint1", "fr3_finger_joint2"]
 HOME = np.array([0.0, -0.791, 0.0, -2.098, 0.0, 2.092, -2.356, 0.035, 0.035])
 
 
@@ -30,6 +31,7 @@ def graph(tmp_path_factory):
     nan_node = start_policy_node(nan_bundle, tmp / "nan.log", f"command_joints:=[{', '.join(ARM[::-1])}]",
                                  "rate_hz:=20.0", "status_rate_hz:=10.0")
     dry_node = start_policy_node(ok_bundle, tmp / "dry.log", "dry_run:=true", "output:=joint_trajectory",
+                                 f"robot_joints:=[{', '.join(FR3_JOINTS)}]",
                                  "image_topic:=/probe/camera", "rate_hz:=20.0", "status_rate_hz:=10.0",
                                  remaps=("__node:=policy_dry", "/joint_states:=/probe/joint_states"))
     probe = Probe()
@@ -69,12 +71,12 @@ def test_dry_run_refusals_and_remapping(graph):
     assert probe.spin_until(lambda: status().get("state") == "waiting", timeout=120), (tmp / "dry.log").read_text()
 
     # Joint states without the fingers and mono8 images: refused, reported, nothing commanded.
-    arm_only = joint_state_msg(ARM, HOME[:7], np.zeros(7))
+    arm_only = joint_state_msg(FR3_JOINTS[:7], HOME[:7], np.zeros(7))  # the robot's names (robot_joints)
     mono = numpy_to_image(np.zeros((48, 64), np.uint8), "mono8")
     probe.spin_publishing(2.0, 0.05, lambda: (joints.publish(arm_only), camera.publish(mono)))
     probe.spin_for(0.3)
     s = status()
-    assert s["state"] == "waiting" and s["missing_joints"] == ["panda_finger_joint1", "panda_finger_joint2"]
+    assert s["state"] == "waiting" and s["missing_joints"] == ["fr3_finger_joint1", "fr3_finger_joint2"]
     assert s["counts"]["rejected_images"] > 5 and s["malformed_messages"]["/probe/joint_states"] > 5
     assert not shadow
 
@@ -82,7 +84,7 @@ def test_dry_run_refusals_and_remapping(graph):
     bad = numpy_to_image(np.zeros((48, 64, 3), np.uint8), "rgb8")
     bad.data = bytes(100)
     camera.publish(bad)
-    names = ["extra_joint", *FRANKA_JOINTS[::-1]]
+    names = ["extra_joint", *FR3_JOINTS[::-1]]
     full = joint_state_msg(names, np.concatenate([[0.5], HOME[::-1]]), np.zeros(10))
     rgb = numpy_to_image(np.full((48, 64, 3), 128, np.uint8), "rgb8")
     probe.spin_publishing(2.0, 0.05, lambda: (joints.publish(full), camera.publish(rgb)))
@@ -91,7 +93,7 @@ def test_dry_run_refusals_and_remapping(graph):
     assert s["malformed_messages"]["/probe/camera"] == 1
     assert len(shadow) >= 20
     trajectory = shadow[-1][1]
-    assert list(trajectory.joint_names) == list(FRANKA_JOINTS)
+    assert list(trajectory.joint_names) == FR3_JOINTS
     point = trajectory.points[0]
     assert np.all(np.isfinite(point.positions)) and point.time_from_start.nanosec == 50_000_000
     # The "robot" (this probe) never follows, so the tracking limit (0.2) keeps commands near its position.
