@@ -94,6 +94,8 @@ class PolicyNodeConfig:
     """Hold when the newest camera image is older than this (seconds, by receive time)."""
     joint_timeout: float = 0.25
     """Hold when the newest joint state is older than this (seconds, by receive time)."""
+    latch_watchdog: bool = False
+    """A stale input e-stops (latched until ~/reset) instead of holding until the inputs are fresh again."""
     estop_topic: str = "/estop"
     """std_msgs/Bool: True latches an e-stop hold until ~/reset."""
     status_rate_hz: float = 5.0
@@ -215,7 +217,8 @@ class PolicyNode(PrecontrolNode):
             raise ValueError(f"command_joints {unknown} are not joints of the policy ({list(joints)})")
         self.command_index = np.array([joints.index(j) for j in self.command_joints], np.intp)
         self.rate_hz = cfg.rate_hz or 1.0 / self.bundle.action.dt
-        self.commander = SafeCommander(self._limits(), CommandGate(cfg.image_timeout, cfg.joint_timeout))
+        self.commander = SafeCommander(self._limits(), CommandGate(cfg.image_timeout, cfg.joint_timeout,
+                                                                           cfg.latch_watchdog))
         lim = self.commander.filter.limits
         self.get_logger().info(
             f"commanding {list(self.command_joints)} at {self.rate_hz:.1f} Hz on "

@@ -137,13 +137,15 @@ class CommandGate:
 
     evaluate() returns (state, reason): WAITING until both inputs have arrived once; RUNNING while both are
     fresher than their timeouts; HOLDING when one is stale (resumes by itself when both are fresh again);
-    ESTOPPED from estop() until reset() succeeds, whatever the inputs do.
+    ESTOPPED from estop() until reset() succeeds, whatever the inputs do. With latch_watchdog, a stale input
+    after the start e-stops instead of holding, so that only a person's reset resumes motion.
     """
 
-    def __init__(self, image_timeout: float, joint_timeout: float):
+    def __init__(self, image_timeout: float, joint_timeout: float, latch_watchdog: bool = False):
         if image_timeout <= 0 or joint_timeout <= 0:
             raise ValueError(f"input timeouts must be positive, got image {image_timeout}, joints {joint_timeout}")
         self.image_timeout, self.joint_timeout = image_timeout, joint_timeout
+        self.latch_watchdog = latch_watchdog
         self.estop_reason: str | None = None
         self.estop_input = False
         self.started = False
@@ -179,6 +181,9 @@ class CommandGate:
                  for what, t, timeout in (("camera image", image_time, self.image_timeout),
                                           ("joint state", joint_time, self.joint_timeout)) if now - t > timeout]
         if stale:
+            if self.started and self.latch_watchdog:
+                self.estop("watchdog: " + "; ".join(stale))
+                return ESTOPPED, self.estop_reason
             return (HOLDING if self.started else WAITING), "; ".join(stale)
         self.started = True
         return RUNNING, ""

@@ -2,7 +2,8 @@
 `precontrol-bag play` into the policy node, which drives the stand-in robot; all real processes over DDS.
 
 The recording never moves (its joint states are what they were), so the node's tracking limit must keep the
-commands within max_tracking_error of the recorded position; when the bag ends, the watchdog must hold.
+commands within max_tracking_error of the recorded position; when the bag ends, the watchdog (latching here)
+must hold the recorded position.
 """
 import json
 import sys
@@ -59,7 +60,7 @@ def test_replayed_bag_drives_the_standin_robot(tmp_path):
                      "-r", "/camera/camera/color/image_raw:=/standin/camera"], tmp_path / "standin.log")
     policy = start_policy_node(bundle, tmp_path / "policy.log", f"command_joints:=[{', '.join(ARM[::-1])}]",
                                "rate_hz:=30.0", "image_timeout:=0.5", f"max_tracking_error:={TRACKING}",
-                               "status_rate_hz:=10.0")
+                               "status_rate_hz:=10.0", "latch_watchdog:=true")
     probe = Probe()
     standin_state = probe.record(String, "/standin_robot/state")
     player = None
@@ -69,8 +70,9 @@ def test_replayed_bag_drives_the_standin_robot(tmp_path):
         player = start([sys.executable, "-m", "bag.cli", "play", str(bag), "--delay", "1.0"], tmp_path / "play.log")
         assert probe.spin_until(lambda: probe.status.get("state") == "running", timeout=30), \
             (tmp_path / "play.log").read_text()
-        assert probe.spin_until(lambda: probe.status.get("state") == "holding", timeout=SECONDS + 10)
-        assert "older than" in probe.status["reason"]  # the bag ended: its inputs went stale
+        # The bag ends, its inputs go stale; with latch_watchdog that is a latched e-stop, not a hold.
+        assert probe.spin_until(lambda: probe.status.get("state") == "estopped", timeout=SECONDS + 10)
+        assert probe.status["reason"].startswith("watchdog: ") and "older than" in probe.status["reason"]
         probe.spin_for(0.5)
         assert player.wait(timeout=30) == 0
     finally:

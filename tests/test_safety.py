@@ -125,3 +125,12 @@ def test_filter_brakes_before_a_position_limit_within_the_acceleration_limit():
     assert np.max(np.abs(np.diff(np.concatenate([[0.0], steps])))) <= change * (1 + 1e-9)
     assert np.max(steps) == pytest.approx(0.01)  # it did reach the velocity limit on the way
     assert f.hits["braking"] > 0
+
+
+def test_gate_can_latch_the_watchdog():
+    gate = CommandGate(0.5, 0.5, latch_watchdog=True)
+    assert gate.evaluate(0.0, 0.0, 0.0)[0] == RUNNING
+    state, reason = gate.evaluate(1.0, 0.0, 1.0)
+    assert state == ESTOPPED and reason.startswith("watchdog: camera image")
+    assert gate.evaluate(1.1, 1.1, 1.1)[0] == ESTOPPED  # fresh again: still latched
+    assert gate.reset()[0] and gate.evaluate(1.2, 1.2, 1.2)[0] == RUNNING
