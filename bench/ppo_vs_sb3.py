@@ -4,13 +4,18 @@ Both train on the same vectorised sim env (same envs, same worker processes, tor
 process) and are evaluated the same way: every --eval-interval env steps, --eval-episodes deterministic
 episodes on a separate evaluation env (learner.evaluate). Each stops at the first evaluation reaching
 --target success, or at --max-steps. Wall time counts training only (rollouts + updates), not evaluations.
+The two run at the same time in two processes, so that on a shared, noisy machine both see the same load
+(once the first is done the other runs on a quieter machine: a bias in favour of the slower one).
 Prints one JSON line: per library the env steps and wall seconds to the target, and the wall-time ratio.
+SB3 settings: its defaults (lr 3e-4, clip 0.2, value coefficient 0.5, grad norm 0.5) on MVP's network
+sizes (ELU), 4 minibatches x 10 epochs of the same 64 x 32 rollout.
 
     nice -n 10 .venv/bin/python bench/ppo_vs_sb3.py
 """
 import argparse
 import dataclasses
 import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -153,24 +158,41 @@ def main() -> None:
     parser.add_argument("--sb3-n-steps", type=int, default=32)
     parser.add_argument("--sb3-batch-size", type=int, default=512)
     parser.add_argument("--sb3-learning-rate", type=float, default=3e-4)
-    parser.add_argument("--max-steps", type=int, default=1_500_000)
-    parser.add_argument("--eval-interval", type=int, default=32_768, help="env steps between evaluations")
+    parser.add_argument("--max-steps", type=int, default=600_000)
+    parser.add_argument("--eval-interval", type=int, default=40_960, help="env steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=50)
     parser.add_argument("--eval-envs", type=int, default=25)
     parser.add_argument("--target", type=float, default=0.95)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--only", choices=("precontrol", "sb3"), default=None, help="run one side only")
+    parser.add_argument("--only", choices=("precontrol", "sb3"), default=None,
+                        help="run one side only (default: both at once, in two processes)")
+    parser.add_argument("--result-file", default="", help="with --only: also write the JSON figures here")
     args = parser.parse_args()
-    torch.set_num_threads(1)
     figures = {"task": args.task, "num_envs": args.num_envs, "num_workers": args.num_workers, "target": args.target}
-    if args.only != "sb3":
-        figures["precontrol"] = run_precontrol(args)
-    if args.only != "precontrol":
-        figures["sb3"] = run_sb3(args)
-    if "precontrol" in figures and "sb3" in figures:
+    if args.only:
+        torch.set_num_threads(1)
+        figures[args.only] = run_precontrol(args) if args.only == "precontrol" else run_sb3(args)
+        if args.result_file:  # a child of the side-by-side run: the parent prints the one JSON line
+            Path(args.result_file).write_text(json.dumps(figures))
+            return
+    else:
+        figures.update(run_side_by_side())
+        # Where SB3 did not reach the target, its figure is the time it had spent: the ratio is an upper bound.
         figures["wall_ratio_precontrol_over_sb3"] = round(
             figures["precontrol"]["train_seconds"] / max(figures["sb3"]["train_seconds"], 1e-9), 3)
     print(json.dumps(figures))
+
+
+def run_side_by_side() -> dict:
+    """Both libraries at the same time, so that on a shared machine both train under the same load."""
+    results = Path(tempfile.mkdtemp(prefix="bench-ppo-vs-sb3-"))
+    children = {side: subprocess.Popen([sys.executable, __file__, *sys.argv[1:], "--only", side,
+                                        "--result-file", str(results / f"{side}.json")])
+                for side in ("precontrol", "sb3")}
+    for side, child in children.items():
+        if child.wait() != 0:
+            raise RuntimeError(f"the {side} side of the benchmark failed with exit code {child.returncode}")
+    return {side: json.loads((results / f"{side}.json").read_text())[side] for side in children}
 
 
 if __name__ == "__main__":
