@@ -14,9 +14,7 @@ JSON status on `~/status` (std_msgs/String): state, input ages, inference latenc
 """
 import array
 import json
-import os
 import sys
-import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
@@ -34,12 +32,11 @@ from learner.bundle import load_bundle
 from msgs_py.image import image_to_numpy
 from msgs_py.joints import joint_arrays
 from nodes.base import PrecontrolNode, run_node
+from nodes.frame_encoder import Embedded, EncoderWorker, Frame
 from nodes.safety import RUNNING, WAITING, CommandGate, SafeCommander, make_limits
 
 OUTPUTS = ("forward_command", "joint_trajectory")
 ENCODINGS = ("rgb8", "bgr8")
-ENCODER_NICENESS = 3
-"""How much nicer (lower CPU priority) the encoder thread is than the command thread (Linux)."""
 # Commands must arrive: reliable (readers of either reliability match a reliable writer).
 RELIABLE = QoSProfile(depth=10)
 # An e-stop reader that fails to match its writer is the worst case: best effort matches writers of either
@@ -111,79 +108,6 @@ class PolicyNodeConfig:
     trace: bool = False
     """Publish ~/trace (JSON per first command from each image: its number and the image stamp), for
     bench/policy_latency.py; Float64MultiArray commands then carry their number in layout.data_offset."""
-
-
-@dataclass(frozen=True)
-class Frame:
-    pixels: np.ndarray
-    """(H, W, 3) uint8, a view of the message's buffer."""
-    bgr: bool
-    stamp: object
-    """The image's header stamp (builtin_interfaces/Time)."""
-    received: float
-    """time.monotonic() at arrival: the watchdog's clock (robot and camera clocks may differ from ours)."""
-    sequence: int
-
-
-@dataclass(frozen=True)
-class Embedded:
-    embedding: np.ndarray
-    received: float
-    stamp: object
-    sequence: int
-
-
-class EncoderWorker:
-    """Runs the encoder on the newest camera frame in a thread of its own, so that the fixed-rate command timer
-    never waits for inference; a frame that arrives while the encoder is busy replaces the waiting one (counted
-    in `skipped`): the policy always sees the newest image, and the watchdog sees how old it is."""
-
-    def __init__(self, embed, on_done, logger):
-        self.embed, self.on_done, self.logger = embed, on_done, logger
-        self.pending: Frame | None = None
-        self.sequence = 0
-        self.skipped = 0
-        self.condition = threading.Condition()
-        self.closed = False
-        self.thread = threading.Thread(target=self._run, name="encoder", daemon=True)
-        self.thread.start()
-
-    def submit(self, pixels: np.ndarray, bgr: bool, stamp, received: float) -> None:
-        with self.condition:
-            if self.pending is not None:
-                self.skipped += 1
-            self.sequence += 1
-            self.pending = Frame(pixels, bgr, stamp, received, self.sequence)
-            self.condition.notify()
-
-    def _run(self) -> None:
-        # Under CPU contention the command timer must win over the encoder: a late image only ages (and the
-        # watchdog sees it), a late command period is a robot that is not being told to hold.
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
-                           min(19, os.getpriority(os.PRIO_PROCESS, 0) + ENCODER_NICENESS))
-        except (AttributeError, OSError):  # not Linux: threads share the process priority
-            pass
-        while True:
-            with self.condition:
-                self.condition.wait_for(lambda: self.pending is not None or self.closed)
-                if self.closed:
-                    return
-                frame, self.pending = self.pending, None
-            started, cpu_started = time.perf_counter(), time.thread_time()
-            try:
-                embedding = self.embed(frame.pixels, frame.bgr)
-            except Exception as error:  # a frame the encoder cannot take must not end the thread
-                self.logger.error(f"encoder failed on a frame: {type(error).__name__}: {error}",
-                                  throttle_duration_sec=5.0)
-                continue
-            self.on_done(frame, embedding, time.perf_counter() - started, time.thread_time() - cpu_started)
-
-    def close(self) -> None:
-        with self.condition:
-            self.closed = True
-            self.condition.notify()
-        self.thread.join(timeout=5.0)
 
 
 def percentiles(values) -> dict[str, float]:
@@ -397,6 +321,7 @@ class PolicyNode(PrecontrolNode):
             return None if t is None else round(now - t, 4)
         return {
             "state": commander.state, "reason": commander.reason, "dry_run": self.config.dry_run,
+            "mode": "dry-run" if self.config.dry_run else "live",
             "rate_hz": self.rate_hz, "command_joints": list(self.command_joints),
             "image_age_s": age(None if self.embedded is None else self.embedded.received), "joint_age_s": age(self.joint_time),
             "estop_input": commander.gate.estop_input, "estop_latched": commander.gate.estop_reason is not None,

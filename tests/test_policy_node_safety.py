@@ -89,7 +89,7 @@ def test_dry_run_refusals_and_remapping(graph):
     rgb = numpy_to_image(np.full((48, 64, 3), 128, np.uint8), "rgb8")
     probe.spin_publishing(2.0, 0.05, lambda: (joints.publish(full), camera.publish(rgb)))
     s = status()
-    assert s["state"] == "running" and s["dry_run"] and s["missing_joints"] == []
+    assert s["state"] == "running" and s["dry_run"] and s["mode"] == "dry-run" and s["missing_joints"] == []
     assert s["malformed_messages"]["/probe/camera"] == 1
     assert len(shadow) >= 20
     trajectory = shadow[-1][1]
