@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
@@ -169,6 +170,13 @@ class Player(Node):
               f"{' (paused)' if self.clock.paused else ''}", file=sys.stderr, flush=True)
         self._next_progress = time.monotonic() + self.config.progress_period_s
 
+    def wait_for_acks(self, timeout_s: float = 2.0):
+        """Wait until reliable subscribers have acknowledged what was published: destroying a publisher
+        earlier can lose its last messages."""
+        deadline = time.monotonic() + timeout_s
+        for publisher in self.publishers_by_topic.values():
+            publisher.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))
+
     def play(self):
         """Play once (or until interrupted with `loop`); returns the number of messages published."""
         self._next_clock = time.monotonic()
@@ -211,7 +219,10 @@ def play(bag_path: str | Path, config: PlayConfig = PlayConfig()) -> int:
     spinner.start()
     signal.signal(signal.SIGUSR1, lambda *_: player.set_paused(not player.clock.paused))
     try:
-        return player.play()
+        published = player.play()
+        if rclpy.ok():  # after SIGTERM the publishers are already unusable
+            player.wait_for_acks()
+        return published
     except KeyboardInterrupt:
         return player.published
     finally:

@@ -163,9 +163,11 @@ def test_replay_keeps_the_recorded_timing(tmp_path, our_bag, rate):
     # shared 2-core machine a stall of the listener or the player delays a few deliveries by up to ~0.2 s
     # (measured), so the bound is on 3/4 of them, and the spacing is the Theil-Sen slope (median over pairs).
     lateness = times - period * np.arange(N)
-    assert np.percentile(np.abs(lateness - np.median(lateness)), 75) < 0.02
+    deviation = np.abs(lateness - np.median(lateness))
+    assert np.percentile(deviation, 75) < 0.02, np.round(deviation, 3)
     i, j = np.triu_indices(N, 1)
-    assert abs(np.median((times[j] - times[i]) / (j - i)) - period) < 0.03 * period
+    slope = np.median((times[j] - times[i]) / (j - i))
+    assert abs(slope - period) < 0.03 * period, (slope, np.round(np.diff(times), 3))
 
 
 def test_topic_filter_remap_and_latched_qos(tmp_path, our_bag):
