@@ -63,7 +63,7 @@ def measure(bundle: Path, workdir: Path, seconds: float, rate: float, precision:
     traces = probe.record(String, "/policy/trace")
     standin = start_standin(workdir / "standin.log")
     policy = start_policy_node(bundle, workdir / "policy.log", "trace:=true", f"rate_hz:={rate}",
-                               f"precision:={precision}", "status_rate_hz:=2.0")
+                               f"precision:={precision}", "status_rate_hz:=2.0", "require_arming:=false")
     try:
         if not probe.spin_until(lambda: probe.status.get("state") == "running", timeout=180):
             raise RuntimeError(f"policy node did not start:\n{(workdir / 'policy.log').read_text()}")

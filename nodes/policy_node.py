@@ -37,6 +37,7 @@ from nodes.safety import RUNNING, WAITING, CommandGate, SafeCommander, make_limi
 
 OUTPUTS = ("forward_command", "joint_trajectory")
 ENCODINGS = ("rgb8", "bgr8")
+NOT_ARMED = "not armed: call ~/reset (std_srvs/Trigger) to start the policy"
 # Commands must arrive: reliable (readers of either reliability match a reliable writer).
 RELIABLE = QoSProfile(depth=10)
 # An e-stop reader that fails to match its writer is the worst case: best effort matches writers of either
@@ -91,6 +92,8 @@ class PolicyNodeConfig:
     """Hold when the newest camera image is older than this (seconds, by receive time)."""
     joint_timeout: float = 0.25
     """Hold when the newest joint state is older than this (seconds, by receive time)."""
+    require_arming: bool = True
+    """Start e-stopped ("not armed"): hold the measured position until an operator calls ~/reset."""
     latch_watchdog: bool = False
     """A stale input e-stops (latched until ~/reset) instead of holding until the inputs are fresh again."""
     estop_topic: str = "/estop"
@@ -143,6 +146,8 @@ class PolicyNode(PrecontrolNode):
         self.rate_hz = cfg.rate_hz or 1.0 / self.bundle.action.dt
         self.commander = SafeCommander(self._limits(), CommandGate(cfg.image_timeout, cfg.joint_timeout,
                                                                            cfg.latch_watchdog))
+        if cfg.require_arming:
+            self.commander.gate.estop(NOT_ARMED)
         lim = self.commander.filter.limits
         self.get_logger().info(
             f"commanding {list(self.command_joints)} at {self.rate_hz:.1f} Hz on "

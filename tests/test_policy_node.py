@@ -35,7 +35,8 @@ def graph(tmp_path_factory):
     policy = start_policy_node(bundle, tmp / "policy.log", f"command_joints:=[{', '.join(CONTROLLER)}]",
                                f"rate_hz:={RATE}", f"max_velocity:={MAX_VELOCITY}",
                                f"max_acceleration:={MAX_ACCELERATION}", f"limit_margin:={MARGIN}",
-                               f"image_timeout:={IMAGE_TIMEOUT}", "status_rate_hz:=10.0")
+                               f"image_timeout:={IMAGE_TIMEOUT}", "status_rate_hz:=10.0",
+                               "require_arming:=false")
     probe = Probe()
     meta = json.loads((bundle / "bundle.json").read_text())
     try:

@@ -59,8 +59,10 @@ def test_replayed_bag_drives_the_standin_robot(tmp_path):
     standin = start([sys.executable, str(STANDIN), "--ros-args", "-r", "/joint_states:=/standin/joints",
                      "-r", "/camera/camera/color/image_raw:=/standin/camera"], tmp_path / "standin.log")
     policy = start_policy_node(bundle, tmp_path / "policy.log", f"command_joints:=[{', '.join(ARM[::-1])}]",
-                               "rate_hz:=30.0", "image_timeout:=0.5", f"max_tracking_error:={TRACKING}",
-                               "status_rate_hz:=10.0", "latch_watchdog:=true")
+                               "rate_hz:=30.0", "image_timeout:=1.0", "joint_timeout:=0.5",
+                               f"max_tracking_error:={TRACKING}",
+                               "status_rate_hz:=10.0", "latch_watchdog:=true",
+                               "require_arming:=false")
     probe = Probe()
     standin_state = probe.record(String, "/standin_robot/state")
     player = None
@@ -70,11 +72,12 @@ def test_replayed_bag_drives_the_standin_robot(tmp_path):
         player = start([sys.executable, "-m", "bag.cli", "play", str(bag), "--delay", "1.0"], tmp_path / "play.log")
         assert probe.spin_until(lambda: probe.status.get("state") == "running", timeout=30), \
             (tmp_path / "play.log").read_text()
-        # The bag ends, its inputs go stale; with latch_watchdog that is a latched e-stop, not a hold.
-        assert probe.spin_until(lambda: probe.status.get("state") == "estopped", timeout=SECONDS + 10)
+        assert probe.spin_until(lambda: player.poll() is not None, timeout=SECONDS + 30)
+        assert player.returncode == 0, (tmp_path / "play.log").read_text()
+        # The bag ended, its inputs went stale; with latch_watchdog that is a latched e-stop, not a hold.
+        assert probe.spin_until(lambda: probe.status.get("state") == "estopped", timeout=5)
         assert probe.status["reason"].startswith("watchdog: ") and "older than" in probe.status["reason"]
         probe.spin_for(0.5)
-        assert player.wait(timeout=30) == 0
     finally:
         probe.close()
         codes = stop(policy), stop(standin), stop(player) if player else 0

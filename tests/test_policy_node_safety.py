@@ -10,6 +10,7 @@ import pytest
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import String
+from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from msgs_py.image import numpy_to_image
@@ -29,7 +30,7 @@ def graph(tmp_path_factory):
     ok_bundle = make_bundle(tmp / "ok")
     standin = start_standin(tmp / "standin.log")
     nan_node = start_policy_node(nan_bundle, tmp / "nan.log", f"command_joints:=[{', '.join(ARM[::-1])}]",
-                                 "rate_hz:=20.0", "status_rate_hz:=10.0")
+                                 "rate_hz:=20.0", "status_rate_hz:=10.0", "require_arming:=false")
     dry_node = start_policy_node(ok_bundle, tmp / "dry.log", "dry_run:=true", "output:=joint_trajectory",
                                  f"robot_joints:=[{', '.join(FR3_JOINTS)}]",
                                  "image_topic:=/probe/camera", "rate_hz:=20.0", "status_rate_hz:=10.0",
@@ -68,7 +69,12 @@ def test_dry_run_refusals_and_remapping(graph):
     camera = probe.node.create_publisher(Image, "/probe/camera", qos_profile_sensor_data)
     joints = probe.node.create_publisher(JointState, "/probe/joint_states", qos_profile_sensor_data)
     status = lambda: json.loads(statuses[-1][1].data) if statuses else {}
-    assert probe.spin_until(lambda: status().get("state") == "waiting", timeout=120), (tmp / "dry.log").read_text()
+    # require_arming (the default): e-stopped until an operator resets, even before any input.
+    assert probe.spin_until(lambda: status().get("state") == "estopped", timeout=120), (tmp / "dry.log").read_text()
+    assert status()["reason"].startswith("not armed")
+    reset = probe.call(Trigger, "/policy_dry/reset", Trigger.Request())
+    assert reset.success and reset.message == "e-stop released"
+    assert probe.spin_until(lambda: status().get("state") == "waiting", timeout=5)
 
     # Joint states without the fingers and mono8 images: refused, reported, nothing commanded.
     arm_only = joint_state_msg(FR3_JOINTS[:7], HOME[:7], np.zeros(7))  # the robot's names (robot_joints)
