@@ -68,8 +68,9 @@ def measure(bundle: Path, workdir: Path, seconds: float, rate: float, precision:
         if not probe.spin_until(lambda: probe.status.get("state") == "running", timeout=180):
             raise RuntimeError(f"policy node did not start:\n{(workdir / 'policy.log').read_text()}")
         probe.spin_for(2.0)  # warm-up
-        first = len(traces)
+        first, commands_before = len(traces), len(received_ns)
         probe.spin_for(seconds)
+        commands_per_s = (len(received_ns) - commands_before) / seconds
         window = [json.loads(m.data) for _, m in traces[first:]]
         status = probe.status
     finally:
@@ -81,7 +82,8 @@ def measure(bundle: Path, workdir: Path, seconds: float, rate: float, precision:
                                                                                     for t in window]),
             "embed_ms": status["inference_ms"]["embed"], "embed_cpu_ms": status["inference_ms"]["embed_cpu"],
             "policy_ms": status["inference_ms"]["policy"], "images_used_per_s": round(len(window) / seconds, 1),
-            "rate_hz": status["rate_hz"], "frames_skipped": status["frames_skipped"]}
+            "rate_hz": status["rate_hz"], "commands_per_s": round(commands_per_s, 1),
+            "frames_skipped": status["frames_skipped"]}
 
 
 def main() -> None:

@@ -37,6 +37,7 @@ from nodes.safety import RUNNING, WAITING, CommandGate, SafeCommander, make_limi
 
 OUTPUTS = ("forward_command", "joint_trajectory")
 ENCODINGS = ("rgb8", "bgr8")
+GIL_SWITCH_INTERVAL_S = 0.0005
 NOT_ARMED = "not armed: call ~/reset (std_srvs/Trigger) to start the policy"
 # Commands must arrive: reliable (readers of either reliability match a reliable writer).
 RELIABLE = QoSProfile(depth=10)
@@ -132,6 +133,9 @@ class PolicyNode(PrecontrolNode):
         if cfg.output not in OUTPUTS:
             raise ValueError(f"parameter 'output' must be one of {OUTPUTS}, got {cfg.output!r}")
         torch.set_num_threads(cfg.torch_threads)
+        # Every torch op releases and retakes the GIL; with the encoder thread busy, each retake may wait a whole
+        # switch interval (5 ms by default), which made command periods late under load. 0.5 ms bounds that.
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self.bundle = load_bundle(cfg.bundle, precision=cfg.precision, device=cfg.device)
         self.get_logger().info(self.bundle.summary())
         joints = self.robot_joints = tuple(cfg.robot_joints) or self.bundle.joint_names
