@@ -1,6 +1,6 @@
 """Linear probe: is the frozen embedding a real representation of the scene?
 
-FrankaReach wrist frames are embedded by each encoder; a ridge regressor maps embedding -> goal position (world
+FrankaReach wrist frames are embedded by each encoder; a ridge regressor (and a small MLP) maps embedding -> goal position (world
 frame), goal - hand (what the camera sees) and hand position (the camera's own pose, seen as the table's), fitted on a train split of episodes and scored on held-out
 episodes (each reset draws a new goal, so no goal appears in both splits). Raw pixels give a reference.
 
@@ -100,13 +100,46 @@ def ridge_fit_predict(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarr
     return b @ (a.T @ alpha) + y_mean
 
 
+def mlp_fit_predict(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_val: np.ndarray,
+                    x_test: np.ndarray, seed: int, hidden: int = 256, steps: int = 1000) -> np.ndarray:
+    """A 2-hidden-layer MLP (standardised inputs and targets, Adam, weight decay), stopped at its best validation
+    loss. x: (n, d), y: (n, k) -> predictions for x_test (m, k)."""
+    import torch
+
+    torch.manual_seed(seed)
+    mean, std = x_train.mean(0), x_train.std(0) + 1e-6
+    y_mean, y_std = y_train.mean(0), y_train.std(0) + 1e-9
+    t = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+    xt, yt, xv, yv = t((x_train - mean) / std), t((y_train - y_mean) / y_std), t((x_val - mean) / std), t((y_val - y_mean) / y_std)
+    net = torch.nn.Sequential(torch.nn.Linear(x_train.shape[1], hidden), torch.nn.GELU(), torch.nn.Linear(hidden, hidden),
+                              torch.nn.GELU(), torch.nn.Linear(hidden, y_train.shape[1]))
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-2)
+    best, best_state = float("inf"), None
+    for step in range(steps):
+        idx = torch.randint(0, len(xt), (128,))
+        loss = ((net(xt[idx]) - yt[idx]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 50 == 49:
+            with torch.no_grad():
+                val = float(((net(xv) - yv) ** 2).mean())
+            if val < best:
+                best, best_state = val, {k: v.clone() for k, v in net.state_dict().items()}
+    net.load_state_dict(best_state)
+    with torch.no_grad():
+        return net(t((x_test - mean) / std)).numpy() * y_std + y_mean
+
+
 def r2(y: np.ndarray, pred: np.ndarray) -> float:
     """Coefficient of determination, averaged over the output coordinates."""
     return float(np.mean(1 - ((y - pred) ** 2).sum(0) / ((y - y.mean(0)) ** 2).sum(0)))
 
 
-def probe_features(features: np.ndarray, data: dict, train: np.ndarray, test: np.ndarray, seed: int) -> dict:
-    """Ridge with its strength chosen on a validation split of train episodes; -> test R^2 and RMSE per target."""
+def probe_features(features: np.ndarray, data: dict, train: np.ndarray, test: np.ndarray, seed: int,
+                   with_mlp: bool = True) -> dict:
+    """Ridge with its strength chosen on a validation split of train episodes, and a small MLP stopped early on the
+    same split; -> test R^2 and RMSE per target, for both."""
     rng = np.random.default_rng(seed)
     train_episodes = np.unique(data["episode"][train])
     val_episodes = rng.choice(train_episodes, len(train_episodes) // 5, replace=False)
@@ -119,9 +152,17 @@ def probe_features(features: np.ndarray, data: dict, train: np.ndarray, test: np
         scores = {lam: r2(y[val], ridge_fit_predict(x[fit], y[fit], x[val], lam)) for lam in 10.0 ** np.arange(-4, 3)}
         lam = max(scores, key=scores.get)
         pred = ridge_fit_predict(x[train], y[train], x[test], lam)
-        result[name] = {"r2": round(r2(y[test], pred), 4), "rmse_cm": round(100 * float(np.sqrt(((y[test] - pred) ** 2).sum(1).mean())), 2),
-                        "ridge_lambda": float(lam), "pred": pred}
+        result[name] = {"r2": round(r2(y[test], pred), 4), "rmse_cm": rmse_cm(y[test], pred), "ridge_lambda": float(lam),
+                        "pred": pred}
+        if with_mlp:
+            mlp = mlp_fit_predict(x[fit], y[fit], x[val], y[val], x[test], seed)
+            result[name].update(mlp_r2=round(r2(y[test], mlp), 4), mlp_rmse_cm=rmse_cm(y[test], mlp))
     return result
+
+
+def rmse_cm(y: np.ndarray, pred: np.ndarray) -> float:
+    """Root mean squared 3-D error in centimetres."""
+    return round(100 * float(np.sqrt(((y - pred) ** 2).sum(1).mean())), 2)
 
 
 def save_figure(path: Path, results: dict, data: dict, test: np.ndarray) -> None:
@@ -170,7 +211,9 @@ def main(argv: list[str] | None = None) -> None:
 
     features = {name: enc.encode(data["images"]) for name, enc in encoders.items()}
     features["pixels"] = data["images"].reshape(len(data["images"]), -1).astype(np.float32) / 255.0
-    results = {name: probe_features(f, data, train, test, cfg.seed) for name, f in features.items()}
+    # Raw pixels (12288-d) get the ridge only: an MLP on them costs minutes here and is only a reference.
+    results = {name: probe_features(f, data, train, test, cfg.seed, with_mlp=name != "pixels")
+               for name, f in features.items()}
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -180,9 +223,11 @@ def main(argv: list[str] | None = None) -> None:
                "results": {name: {t: {k: v for k, v in r.items() if k != "pred"} for t, r in res.items()}
                            for name, res in results.items()}}
     (out / "probe.json").write_text(json.dumps(summary, indent=1))
-    print(f"{'features':>40} | " + " | ".join(f"{t + ' R2':>17} {'rmse cm':>8}" for t in TARGETS))
+    print(f"{'features':>40} | " + " | ".join(f"{t:>15} R2 ridge/mlp, rmse cm" for t in TARGETS))
     for name, res in summary["results"].items():
-        print(f"{name:>40} | " + " | ".join(f"{res[t]['r2']:17.3f} {res[t]['rmse_cm']:8.2f}" for t in TARGETS))
+        print(f"{name:>40} | " + " | ".join(f"{res[t]['r2']:7.3f} {res[t].get('mlp_r2', float('nan')):7.3f}  "
+                                            f"{res[t]['rmse_cm']:6.2f} {res[t].get('mlp_rmse_cm', float('nan')):6.2f}"
+                                            for t in TARGETS))
     print(json.dumps(summary))
 
 
