@@ -142,6 +142,7 @@ class SimNode(PrecontrolNode):
             self.diagnostics.count("step_timeouts")
             self.get_logger().warning(f"no actions for step {self.sequence} within {waited:.1f} s: sending it again",
                                       throttle_duration_sec=5.0)
+        self.diagnostics.count("steps_resent")  # before the first action too: each re-send may yield a stale frame
         self.send_step()
 
     def publish_diagnostics(self) -> None:

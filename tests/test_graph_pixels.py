@@ -25,5 +25,8 @@ def test_pixel_graph_pairs_embeddings_and_trains(tmp_path):
         sim = diagnostics(run_dir, f"sim{k}_sim")
         actor = diagnostics(run_dir, f"actor{k}")
         assert sim["counters/actions_applied"] >= 24 and sim.get("counters/action_mismatches", 0) == 0
-        assert actor.get("counters/stale_frames", 0) == 0 and actor.get("counters/encoder_mismatches", 0) == 0
+        # A step the sim node re-sent (it waited for the first policy) is embedded twice; the frame that comes
+        # after the actor acted on the step is dropped as stale, never acted on.
+        assert actor.get("counters/stale_frames", 0) <= sim.get("counters/steps_resent", 0)
+        assert actor.get("counters/encoder_mismatches", 0) == 0
         assert actor["counters/chunks_sent"] >= 3
