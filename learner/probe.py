@@ -88,16 +88,23 @@ def load_or_collect(cfg: ProbeConfig, image_size: int, cache: Path | None) -> di
     return data
 
 
-def ridge_fit_predict(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, lam: float) -> np.ndarray:
-    """Ridge regression on standardised features (dual form: n x n, so pixel features stay cheap).
+def ridge_path(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, lams) -> np.ndarray:
+    """Ridge regression on standardised features for several strengths at the cost of one: the n x n Gram matrix
+    is decomposed once (dual form, so 12288-d pixel features stay cheap).
 
-    x: (n, d), y: (n, k) -> predictions (m, k)."""
+    x: (n, d), y: (n, k), lams: (L,) -> predictions (L, m, k); the penalty is lam x d."""
     mean, std = x_train.mean(0), x_train.std(0) + 1e-6
     a, b = (x_train - mean) / std, (x_test - mean) / std
     y_mean = y_train.mean(0)
-    gram = a @ a.T
-    alpha = np.linalg.solve(gram + lam * a.shape[1] * np.eye(len(a)), y_train - y_mean)
-    return b @ (a.T @ alpha) + y_mean
+    s, u = np.linalg.eigh(a @ a.T)
+    cross = (b @ a.T) @ u  # (m, n)
+    proj = u.T @ (y_train - y_mean)  # (n, k)
+    return np.stack([cross @ (proj / (s + lam * a.shape[1])[:, None]) + y_mean for lam in lams])
+
+
+def ridge_fit_predict(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, lam: float) -> np.ndarray:
+    """x: (n, d), y: (n, k) -> ridge predictions (m, k) for one strength."""
+    return ridge_path(x_train, y_train, x_test, [lam])[0]
 
 
 def mlp_fit_predict(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_val: np.ndarray,
@@ -146,12 +153,15 @@ def probe_features(features: np.ndarray, data: dict, train: np.ndarray, test: np
     val = train & np.isin(data["episode"], val_episodes)
     fit = train & ~val
     x = features.astype(np.float64)
+    lams = 10.0 ** np.arange(-4, 3)
+    y_all = np.concatenate([data[name] for name in TARGETS], axis=1)
+    val_preds = ridge_path(x[fit], y_all[fit], x[val], lams)
+    test_preds = ridge_path(x[train], y_all[train], x[test], lams)
     result = {}
-    for name in TARGETS:
-        y = data[name]
-        scores = {lam: r2(y[val], ridge_fit_predict(x[fit], y[fit], x[val], lam)) for lam in 10.0 ** np.arange(-4, 3)}
-        lam = max(scores, key=scores.get)
-        pred = ridge_fit_predict(x[train], y[train], x[test], lam)
+    for i, name in enumerate(TARGETS):
+        y, cols = data[name], slice(3 * i, 3 * i + 3)
+        best = int(np.argmax([r2(y[val], p[:, cols]) for p in val_preds]))
+        lam, pred = lams[best], test_preds[best][:, cols]
         result[name] = {"r2": round(r2(y[test], pred), 4), "rmse_cm": rmse_cm(y[test], pred), "ridge_lambda": float(lam),
                         "pred": pred}
         if with_mlp:
