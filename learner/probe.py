@@ -219,11 +219,18 @@ def main(argv: list[str] | None = None) -> None:
     test = np.isin(data["episode"], rng.choice(episodes, int(len(episodes) * cfg.test_fraction), replace=False))
     train = ~test
 
-    features = {name: enc.encode(data["images"]) for name, enc in encoders.items()}
+    features = {}
+    for name, enc in encoders.items():
+        start = time.perf_counter()
+        features[name] = enc.encode(data["images"])
+        print(f"[probe] {name}: {len(data['images'])} frames encoded in {time.perf_counter() - start:.0f} s", flush=True)
     features["pixels"] = data["images"].reshape(len(data["images"]), -1).astype(np.float32) / 255.0
-    # Raw pixels (12288-d) get the ridge only: an MLP on them costs minutes here and is only a reference.
-    results = {name: probe_features(f, data, train, test, cfg.seed, with_mlp=name != "pixels")
-               for name, f in features.items()}
+    results = {}
+    for name, f in features.items():
+        start = time.perf_counter()
+        # Raw pixels (12288-d) get the ridge only: an MLP on them costs minutes here and is only a reference.
+        results[name] = probe_features(f, data, train, test, cfg.seed, with_mlp=name != "pixels")
+        print(f"[probe] {name}: regressions fitted in {time.perf_counter() - start:.0f} s", flush=True)
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
