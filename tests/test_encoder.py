@@ -125,3 +125,16 @@ def test_precision_and_device_choice():
     assert enc.dtype in (torch.bfloat16, torch.float32)
     with pytest.raises(ValueError, match="precision"):
         FrozenEncoder(VisionTransformer(VIT_CONFIGS["vit_tiny_patch16_64"]), precision="fp16")
+
+
+def test_shipped_default_and_its_manifest(frames):
+    from learner.encoder import DEFAULT_CONFIG, PRETRAINED_DIR
+
+    manifest = json.loads((PRETRAINED_DIR / "encoder.json").read_text())
+    for key in ("data", "vit_config", "mae_config", "steps", "final_train_loss", "training_time_s", "command"):
+        assert key in manifest, key
+    assert (PRETRAINED_DIR / "encoder.safetensors").stat().st_size <= 25 * 2**20
+    enc = load_encoder("default", precision="fp32")
+    assert enc.config == VIT_CONFIGS[DEFAULT_CONFIG] and enc.embed_dim == 192 and enc.image_size == 64
+    trained, random = enc.encode(frames), load_encoder("random", precision="fp32").encode(frames)
+    assert np.isfinite(trained).all() and cosine(trained, random).max() < 0.99
