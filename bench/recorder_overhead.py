@@ -12,7 +12,10 @@ per-step topic of /sim<k> (env_step, images, embeddings, actions, env<i>/camera/
 should hold every step between its first and last recorded one (steps are keyed by sequence, else header stamp,
 which the sim node makes epoch + sequence x dt), so missing_steps = span - distinct steps recorded; beside it
 the recorder's own sequence-gap loss count (its closing line), MB/s written and the recorder's CPU use.
-Prints one JSON line (goal: with_recorder_vs_without >= 0.95, missing 0).
+Prints one JSON line (goal: with_recorder_vs_without >= 0.95, missing 0). Measured on the shared 2-core machine
+(rounds 2, 40 s): pixels 2 x 8 envs 64x64 0.968 (~160 env steps/s, 0 missing, recorder ~20 % of a core, 3.5 MB/s
+of CDR in (summed from the kept bag), 0.26 MB/s written); oracle 2 x 8 envs 0.671 (1100-2060 env steps/s, 78 and 607 steps missing = the
+recorder's own count, recorder ~34 % of a core, ~1100-1350 msg/s): recording all topics costs this graph a third.
 """
 import argparse
 import json
@@ -121,7 +124,8 @@ def check_bag(run_dir: Path) -> dict:
     return {"topics": len(counts), "messages": sum(counts.values()),
             "per_step_topics": len(per_step), "missing_steps": sum(missing.values()),
             "missing_by_topic": {t: n for t, n in missing.items() if n}, "decode_errors": decode.malformed,
-            "recorder_reported_lost": reported, "recorder_lost_line": closing[-1].split("closed ", 1)[-1] if closing else None,
+            "recorder_reported_lost": reported,
+            "recorder_lost_line": closing[-1].split("closed ", 1)[-1] if closing else None,
             "file_mb": round(size_mb, 2), "written_mb_per_s": round(size_mb / max((end - start) / 1e9, 1e-9), 2),
             "env_step_messages": sum(n for t, n in counts.items() if t.endswith("/env_step"))}
 
