@@ -12,9 +12,4 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 source "$root/deploy/env.sh"
 venv="${PRECONTROL_VENV:-$root/.venv}"
 cd "$root"
-encoder=default
-if [ ! -f learner/pretrained/encoder.safetensors ]; then
-  echo "[main] learner/pretrained/encoder.safetensors is not there yet: using the random encoder instead" >&2
-  encoder=random
-fi
-exec "$venv/bin/python" -m deploy.supervisor --config deploy/configs/pixels_reach.json --set "encoder=$encoder" "$@"
+exec "$venv/bin/python" -m deploy.supervisor --config deploy/configs/pixels_reach.json "$@"
