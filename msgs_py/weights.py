@@ -11,7 +11,7 @@ import json
 import struct
 from dataclasses import dataclass
 
-import safetensors.torch
+from safetensors.torch import load as tensors_from_bytes, save as tensors_to_bytes
 import torch
 from std_msgs.msg import Header
 
@@ -46,7 +46,7 @@ def _signature(key: bytes, version: int, format_: str, config: str, payload: byt
 def pack_weights(state_dict: dict[str, torch.Tensor], version: int, key: bytes, config: dict | None = None,
                  header: Header | None = None) -> PolicyWeights:
     """state dict (tensors on any device) -> signed PolicyWeights; config must be JSON-serialisable."""
-    payload = safetensors.torch.save({name: tensor.detach().cpu().contiguous()
+    payload = tensors_to_bytes({name: tensor.detach().cpu().contiguous()
                                       for name, tensor in state_dict.items()})
     config_json = json.dumps(config or {}, sort_keys=True)
     msg = PolicyWeights(version=version, format=FORMAT, config=config_json)
@@ -70,7 +70,7 @@ def verify_weights(msg: PolicyWeights, key: bytes, newer_than: int | None = None
     if newer_than is not None and msg.version <= newer_than:
         raise WeightsRejected(f"weights version {msg.version} is not newer than {newer_than} (replayed or stale)")
     try:
-        state_dict = safetensors.torch.load(payload)
+        state_dict = tensors_from_bytes(payload)
         config = json.loads(msg.config)
     except Exception as error:  # signed but unreadable: a learner bug, still never to be used
         raise WeightsRejected(f"weights version {msg.version}: unreadable payload or config: {error}") from None
