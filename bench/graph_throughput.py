@@ -12,6 +12,7 @@ Prints one JSON line: env steps/s both ways and their ratio (goal >= 0.95), enco
 their ratio (goal >= 0.9), step latency.
 """
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -66,6 +67,33 @@ def read_json(path: Path) -> dict:
         return {}
 
 
+def total_env_steps(sims: list[Path]) -> float:
+    """Env steps of all sim nodes so far, from their diagnostics files."""
+    return sum(read_json(p).get("counters/env_steps", 0.0) for p in sims)
+
+
+@contextlib.contextmanager
+def supervised_graph(config: dict, run_dir: Path, num_sims: int, warmup: float, stop_timeout: float = 60.0):
+    """Runs `config`'s graph under deploy/supervisor.py in `run_dir`; yields the sim nodes' diagnostics paths once
+    every sim node steps and `warmup` seconds have passed; stops the graph (SIGINT) on exit."""
+    path = run_dir.with_suffix(".json")
+    path.write_text(json.dumps(config))
+    env = {k: v for k, v in os.environ.items() if k != "_ROS_WHEELS_BOOTSTRAP_COMPLETE"}
+    supervisor = subprocess.Popen([sys.executable, "-m", "deploy.supervisor", "--config", str(path), "--run-dir",
+                                   str(run_dir)], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL)
+    sims = [run_dir / "metrics" / "diagnostics" / f"sim{k}_sim.json" for k in range(num_sims)]
+    try:
+        deadline = time.monotonic() + 120
+        while total_env_steps(sims) == 0 and time.monotonic() < deadline:  # processes start, actors get weights
+            time.sleep(0.5)
+        time.sleep(warmup)
+        yield sims
+    finally:
+        supervisor.send_signal(signal.SIGINT)
+        supervisor.wait(timeout=stop_timeout)
+
+
 def graph(args, work: Path) -> dict:
     """Env steps/s of the graph, from the sim nodes' diagnostics over the measuring window."""
     run_dir = work / "graph"
@@ -76,29 +104,12 @@ def graph(args, work: Path) -> dict:
               "parameters": {"sim": {"diagnostics_period_s": 1.0, "publish_views": args.views},
                              "actor": {"diagnostics_period_s": 1.0},
                              "encoder": {"diagnostics_period_s": 1.0, "max_batch": args.num_sims * args.envs_per_sim}}}
-    path = work / "graph.json"
-    path.write_text(json.dumps(config))
-    env = {k: v for k, v in os.environ.items() if k != "_ROS_WHEELS_BOOTSTRAP_COMPLETE"}
-    supervisor = subprocess.Popen([sys.executable, "-m", "deploy.supervisor", "--config", str(path), "--run-dir",
-                                   str(run_dir)], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.DEVNULL)
-    sims = [run_dir / "metrics" / "diagnostics" / f"sim{k}_sim.json" for k in range(args.num_sims)]
-
-    def total_steps() -> float:
-        return sum(read_json(p).get("counters/env_steps", 0.0) for p in sims)
-    try:
-        deadline = time.monotonic() + 120
-        while total_steps() == 0 and time.monotonic() < deadline:  # processes start, actors get weights
-            time.sleep(0.5)
-        time.sleep(args.warmup)
-        t0, s0 = time.monotonic(), total_steps()
+    with supervised_graph(config, run_dir, args.num_sims, args.warmup) as sims:
+        t0, s0 = time.monotonic(), total_env_steps(sims)
         time.sleep(args.seconds)
-        t1, s1 = time.monotonic(), total_steps()
+        t1, s1 = time.monotonic(), total_env_steps(sims)
         figures = [read_json(p) for p in sims]
         encoder = read_json(run_dir / "metrics" / "diagnostics" / "encoder.json")
-    finally:
-        supervisor.send_signal(signal.SIGINT)
-        supervisor.wait(timeout=60)
     return {"env_steps_per_s": (s1 - s0) / (t1 - t0),
             "step_latency_p50_ms": 1e3 * float(np.mean([f.get("step_latency_s/p50", np.nan) for f in figures])),
             "step_latency_p99_ms": 1e3 * float(np.mean([f.get("step_latency_s/p99", np.nan) for f in figures])),

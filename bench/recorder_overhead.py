@@ -21,8 +21,6 @@ recording all topics costs this graph a third.
 import argparse
 import json
 import os
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -35,7 +33,7 @@ import numpy as np  # noqa: E402
 
 from bag.datasets import Decoder  # noqa: E402
 from bag.reader import BagReader  # noqa: E402
-from bench.graph_throughput import read_json  # noqa: E402
+from bench.graph_throughput import supervised_graph, total_env_steps  # noqa: E402
 from bench.recorder import cpu_seconds  # noqa: E402
 from sim.env import CONTROL_DT  # noqa: E402
 
@@ -68,30 +66,13 @@ def run_graph(args, run_dir: Path, record: bool) -> dict:
               "recorder": record, "domain_id": int(os.environ["ROS_DOMAIN_ID"]),
               "learner": {"total_steps": 10**9, "samples_per_update": 10**8, "eval_episodes": 0},
               "parameters": parameters}
-    path = run_dir.with_suffix(".json")
-    path.write_text(json.dumps(config))
-    env = {k: v for k, v in os.environ.items() if k != "_ROS_WHEELS_BOOTSTRAP_COMPLETE"}
-    supervisor = subprocess.Popen([sys.executable, "-m", "deploy.supervisor", "--config", str(path), "--run-dir",
-                                   str(run_dir)], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.DEVNULL)
-    sims = [run_dir / "metrics" / "diagnostics" / f"sim{k}_sim.json" for k in range(args.num_sims)]
-
-    def total_steps() -> float:
-        return sum(read_json(p).get("counters/env_steps", 0.0) for p in sims)
-    try:
-        deadline = time.monotonic() + 120
-        while total_steps() == 0 and time.monotonic() < deadline:  # processes start, actors get weights
-            time.sleep(0.5)
-        time.sleep(args.warmup)
+    with supervised_graph(config, run_dir, args.num_sims, args.warmup, stop_timeout=90) as sims:
         pid = recorder_pid(run_dir) if record else None
         cpu0 = cpu_seconds(pid) if pid else 0.0
-        t0, s0 = time.monotonic(), total_steps()
+        t0, s0 = time.monotonic(), total_env_steps(sims)
         time.sleep(args.seconds)
-        t1, s1 = time.monotonic(), total_steps()
+        t1, s1 = time.monotonic(), total_env_steps(sims)
         cpu1 = cpu_seconds(pid) if pid else 0.0
-    finally:
-        supervisor.send_signal(signal.SIGINT)
-        supervisor.wait(timeout=90)
     result = {"env_steps_per_s": (s1 - s0) / (t1 - t0)}
     if pid:
         result["recorder_cpu_percent"] = round(100 * (cpu1 - cpu0) / (t1 - t0), 1)
