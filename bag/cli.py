@@ -61,10 +61,13 @@ def main(argv=None) -> int:
         from bag.play import PlayConfig, play
         overrides = yaml.safe_load(args.qos_profile_overrides_path.read_text()) if args.qos_profile_overrides_path \
             else {}
-        n = play(args.bag, PlayConfig(rate=args.rate, loop=args.loop, topics=args.topics, exclude=args.exclude,
-                                      remap=_remaps(args.remap), start_offset_s=args.start_offset,
-                                      duration_s=args.duration, start_paused=args.start_paused,
-                                      clock_hz=args.clock, qos_overrides=overrides or {}, delay_s=args.delay))
+        try:
+            n = play(args.bag, PlayConfig(rate=args.rate, loop=args.loop, topics=args.topics, exclude=args.exclude,
+                                          remap=_remaps(args.remap), start_offset_s=args.start_offset,
+                                          duration_s=args.duration, start_paused=args.start_paused,
+                                          clock_hz=args.clock, qos_overrides=overrides or {}, delay_s=args.delay))
+        except ValueError as error:  # a topic not in the bag, a QoS override that makes no sense
+            raise SystemExit(f"precontrol-bag play: {error}") from None
         print(f"published {n} messages", file=sys.stderr)
     elif args.command == "recover":
         from bag.recover import recover, recover_bag

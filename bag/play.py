@@ -105,6 +105,9 @@ class Player(Node):
             raise ValueError(f"rate must be positive, got {config.rate}")
         self.config = config
         self.reader = BagReader(bag_path)
+        missing = sorted(set(config.topics) - set(self.reader.topics))
+        if missing:  # a typo or a topic the recorder left out: playing the rest would look like success
+            raise ValueError(f"topics not in {bag_path}: {missing}; it has {sorted(self.reader.topics)}")
         self.publishers_by_topic = {}
         for name, topic in self.reader.topics.items():
             if (config.topics and name not in config.topics) or name in config.exclude:
@@ -211,7 +214,11 @@ def play(bag_path: str | Path, config: PlayConfig = PlayConfig()) -> int:
     """Run a Player in this process (rclpy initialised here); returns the number of messages published."""
     # No command-line arguments: rcl would read a --remap FROM:=TO of ours as a global remapping rule.
     rclpy.init(args=[])
-    player = Player(bag_path, config)
+    try:
+        player = Player(bag_path, config)
+    except BaseException:
+        rclpy.try_shutdown()
+        raise
     executor = SingleThreadedExecutor()
     executor.add_node(player)
     # Services (pause/resume) are served beside the playback loop, which keeps the main thread for timing.

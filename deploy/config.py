@@ -56,8 +56,8 @@ class RunConfig:
     learner: dict[str, Any] = field(default_factory=dict)
     """ROS parameters passed to the learner node (its PPO settings and the like)"""
     recorder: bool = True
-    """start the recorder node (MCAP of the run's light topics into <run>/bag: metrics, one env's joint states
-    and actions; images and weights stay out, they would fill the disk)"""
+    """start the recorder node: every topic of the run, as published, into <run>/bag (parameters.recorder:
+    {"exclude": [...]} leaves topics out, {"max_file_bytes": ...} splits the files)"""
     parameters: dict[str, dict[str, Any]] = field(default_factory=dict)
     """extra ROS parameters by role ("sim", "encoder", "actor", "recorder"), over those the run sets"""
     finish_with: list[str] = field(default_factory=lambda: ["learner"])
@@ -157,12 +157,16 @@ def run_processes(config: RunConfig) -> dict[str, list[str]]:
             "image_size": config.image_size, "seed": config.seed, **config.learner})
         if config.recorder:
             # Topic names as nodes/graph.py makes them (not imported: it would pull rclpy into the supervisor).
-            topics = ["/precontrol/metrics:precontrol_interfaces/msg/TrainingMetrics"]
-            if namespaces:
-                topics += [f"{namespaces[0]}/env0/joint_states:sensor_msgs/msg/JointState",
-                           f"{namespaces[0]}/actions:precontrol_interfaces/msg/ActionBatch"]
+            # Typed topics are subscribed before discovery, so their first messages are kept; the recorder
+            # finds the rest (weights, diagnostics, anything a user adds) by graph polling.
+            ours = "precontrol_interfaces/msg/"
+            topics = [f"/precontrol/metrics:{ours}TrainingMetrics", f"/precontrol/rollouts:{ours}RolloutChunk"]
+            for namespace in namespaces:
+                topics += [f"{namespace}/env_step:{ours}EnvStep", f"{namespace}/actions:{ours}ActionBatch"]
+                if pixels:
+                    topics += [f"{namespace}/images:{ours}ImageBatch", f"{namespace}/embeddings:{ours}EmbeddingBatch"]
             processes["recorder"] = _node("recorder_node", "recorder", "", {
-                "output_dir": "{run_dir}/bag", "all_topics": False, "topics": topics, **extra.get("recorder", {})})
+                "output_dir": "{run_dir}/bag", "all_topics": True, "topics": topics, **extra.get("recorder", {})})
     for name, argv in config.processes.items():
         processes[name] = [sys.executable if arg == "{python}" else arg for arg in argv]
     return processes

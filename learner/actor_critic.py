@@ -121,11 +121,13 @@ class ActorCritic(nn.Module):
         """State value V(o): (N,)."""
         return self.critic(self.features(obs)).squeeze(-1)
 
-    def act(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Sample actions for rollouts: (actions (N, A), log_probs (N,), values (N,))."""
+    def act(self, obs: dict[str, torch.Tensor], deterministic: bool = False
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Actions for rollouts, sampled (or the mean if deterministic): (actions (N, A), log_probs (N,),
+        values (N,))."""
         features = self.features(obs)
         dist = self.distribution(features)
-        actions = dist.sample()
+        actions = dist.mean if deterministic else dist.sample()
         return actions, dist.log_prob(actions).sum(-1), self.critic(features).squeeze(-1)
 
     def act_deterministic(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:

@@ -6,11 +6,15 @@ For each EnvStep s of its sim node (and, for pixels, the EmbeddingBatch of the s
 stamp) it samples actions from the policy and answers with ActionBatch s. Pairing is exact: a frame of
 another step is never used (an embedding older than the step is `stale_frames`, an EnvStep the actor has
 already answered is `duplicate_steps` and gets the same actions again, a step that does not follow the
-previous one, e.g. after a sim restart, discards the chunk in progress: `chunks_discarded`).
+previous one, e.g. after a sim restart, discards the chunk in progress: `chunks_discarded`). Steps wait for
+their embeddings and are answered in order; one whose frame never comes (a later frame came first, or more
+than MAX_PENDING_STEPS wait) is `unanswered_steps`.
 Chunks of `horizon` steps go to /precontrol/rollouts tagged with the policy version and actor id. Weights
 (/precontrol/policy_weights) are verified with the run's key before use; rejected ones are logged and
 counted (`weights_rejected`) and the actor keeps its version. Verified weights take effect between chunks,
-so one version produces a whole chunk. The actor acts only once it holds a policy.
+so one version produces a whole chunk. The actor acts only once it holds a policy. With deterministic:=true
+it acts with the policy mean: given the same weights, replaying a recorded run's images and env steps into a
+fresh encoder and actor reproduces the recorded ActionBatch messages exactly (tests/test_replay_graph.py).
 """
 import sys
 import time
@@ -34,6 +38,9 @@ from sim.env import CONTROL_DT
 
 MAX_PENDING_EMBEDDINGS = 8
 """Embeddings that arrived before their EnvStep, kept until it comes (lock step: at most one or two)."""
+MAX_PENDING_STEPS = 8
+"""EnvSteps waiting for their embedding, answered in order. A lock-step sim has one at a time; a replayed
+bag does not wait for the actor, so a slow frame lets the next steps arrive before it."""
 
 
 @dataclass
@@ -50,6 +57,9 @@ class ActorNodeConfig:
     wait (asynchronous: the sims never idle during updates, chunks lag 1-2 versions)"""
     seed: int = 0
     """seed of action sampling"""
+    deterministic: bool = False
+    """act with the policy mean instead of sampling (evaluation runs, and runs whose replay must reproduce
+    the recorded actions bit for bit); chunks still go to the learner"""
     torch_threads: int = 1
     """torch threads for the policy (a small MLP: one is plenty)"""
     diagnostics_period_s: float = 5.0
@@ -81,7 +91,7 @@ class ActorNode(PrecontrolNode):
         self.pending_weights = None
         self.chunks_this_version = 0
         self.chunk: ChunkAssembler | None = None   # sized on the first step the policy acts on
-        self.step = None                # the EnvStep waiting to be acted on: (key, arrays, msg header)
+        self.steps = {}                 # key -> EnvStep arrays waiting to be acted on, oldest first
         self.embeddings = {}            # key -> (N, D) embeddings waiting for their EnvStep
         self.last_key = None            # (incarnation, sequence) of the step last acted on
         self.last_actions: ActionBatch | None = None
@@ -136,10 +146,18 @@ class ActorNode(PrecontrolNode):
             self.diagnostics.count("duplicate_steps")
             self.action_pub.publish(self.last_actions)
             return
-        if self.step is not None and self.step[0] != key:
-            self.diagnostics.count("unanswered_steps")  # replaced before it could be acted on
-        self.step = (key, read_env_step(msg))
+        if key in self.steps:
+            return  # re-sent before the actor could act on it: it is waiting already
+        for old in [k for k in self.steps if k[0] != key[0]]:  # the sim restarted: nobody waits for these
+            self.drop_step(old)
+        self.steps[key] = read_env_step(msg)
+        while len(self.steps) > MAX_PENDING_STEPS:
+            self.drop_step(next(iter(self.steps)))
         self.try_act()
+
+    def drop_step(self, key) -> None:
+        del self.steps[key]
+        self.diagnostics.count("unanswered_steps")
 
     def on_embeddings(self, msg: EmbeddingBatch) -> None:
         key = (incarnation(msg.sequence, msg.header), msg.sequence)
@@ -156,9 +174,9 @@ class ActorNode(PrecontrolNode):
             self.diagnostics.count("stale_frames")
         self.try_act()
 
-    def observation(self) -> dict[str, np.ndarray] | None:
-        """The policy observation of the waiting step, or None while its embedding has not arrived."""
-        key, arrays = self.step
+    def observation(self, key) -> dict[str, np.ndarray] | None:
+        """The policy observation of the waiting step `key`, or None while its embedding has not arrived."""
+        arrays = self.steps[key]
         if self.config.obs_kind == "oracle":
             if arrays.state.shape[1] == 0:
                 raise ValueError("EnvStep carries no oracle state (start the sim node with send_state:=true)")
@@ -171,30 +189,43 @@ class ActorNode(PrecontrolNode):
         return {"embedding": embedding, "proprio": arrays.proprio}
 
     def try_act(self) -> None:
-        if self.step is None or self.policy is None:
-            return
-        obs = self.observation()
-        if obs is None:
-            return
-        key, arrays = self.step
+        """Act on the waiting steps, oldest first, as far as their embeddings have arrived."""
+        while self.steps and self.policy is not None:
+            key = next(iter(self.steps))
+            try:
+                obs = self.observation(key)
+            except ValueError:  # logged and counted as malformed by the node's callback wrapper
+                self.drop_step(key)
+                raise
+            if obs is None:
+                if not any(k in self.embeddings for k in self.steps if k != key):
+                    return
+                self.drop_step(key)  # a later step's frame came first (frames come in order): its own was lost
+            elif not self.act(key, obs):
+                return
+
+    def act(self, key, obs: dict[str, np.ndarray]) -> bool:
+        """Answer step `key` with actions and book it into the chunk; False if it must wait for newer weights."""
+        arrays = self.steps[key]
         self.record_outcome(key, arrays, obs)  # books a step once, however often try_act sees it
         if self.chunk.empty and self.pending_weights is not None:
             self.apply_weights()
         if self.chunk.empty and 0 < self.config.chunks_per_version <= self.chunks_this_version:
-            return  # synchronous mode: the step waits for the policy the learner makes from this chunk
-        self.step = None
+            return False  # synchronous mode: the step waits for the policy the learner makes from this chunk
+        del self.steps[key]
         for old in [k for k in self.embeddings if k[0] != key[0] or k[1] <= key[1]]:
             if old != key:
                 self.diagnostics.count("stale_frames")
             del self.embeddings[old]
         tensors = {k: torch.as_tensor(np.asarray(v), dtype=torch.float32) for k, v in obs.items()}
         with torch.no_grad():
-            actions, log_probs, values = self.policy.act(tensors)
+            actions, log_probs, values = self.policy.act(tensors, self.config.deterministic)
         msg = action_batch_msg(key[1], self.version, actions.clamp(-1.0, 1.0).numpy())
         msg.header.stamp = self.get_clock().now().to_msg()
         self.action_pub.publish(msg)
         self.last_key, self.last_actions = key, msg
         self.chunk.add_action(key[1], self.version, obs, actions.numpy(), log_probs.numpy(), values.numpy())
+        return True
 
     def record_outcome(self, key, arrays, obs) -> None:
         """Book the step that just arrived as the outcome of the previous action; send the chunk once full."""

@@ -40,7 +40,7 @@ class RecorderConfig:
     all_topics: bool = True
     """Also record every other topic graph polling discovers (hidden '_' topics excluded)."""
     exclude: list[str] = field(default_factory=list)
-    """Topics never recorded."""
+    """Topics never recorded (wins over `topics`)."""
     poll_period_s: float = 0.2
     """How often the graph is polled for new topics and changed publishers."""
     depth: int = 100
@@ -141,6 +141,8 @@ class RecorderNode(PrecontrolNode):
         self._wanted_untyped = set()
         for entry in c.topics:
             name, _, type_name = (part.strip() for part in entry.partition(":"))
+            if name in c.exclude:
+                continue
             if type_name:
                 self._subscribe(name, type_name, QoSProfile(depth=c.depth, reliability=ReliabilityPolicy.BEST_EFFORT))
             else:

@@ -1,5 +1,5 @@
 """A short real training run (deploy/configs/oracle_reach.json, tiny budget through the supervisor's --set) with
-the recorder recording every topic: rosbags decodes every message of the bag, every recorded topic has
+the recorder as deploy starts it by default: rosbags decodes every message of the bag, every recorded topic has
 messages, and the recorded policy weights verify with the run's weights key (and with no other key)."""
 import json
 import os
@@ -21,7 +21,7 @@ def test_recorded_training_run_decodes_and_weights_verify(tmp_path):
     learner = {"total_steps": 96, "samples_per_update": 48, "num_minibatches": 2, "num_epochs": 1,
                "checkpoint_every": 1, "eval_episodes": 1, "eval_envs": 1, "eval_workers": 1}
     parameters = {"actor": {"horizon": 8, "chunks_per_version": 1},
-                  "sim": {"publish_views": True}, "recorder": {"all_topics": True}}
+                  "sim": {"publish_views": True}}
     env = {k: v for k, v in os.environ.items() if k != "_ROS_WHEELS_BOOTSTRAP_COMPLETE"}
     supervisor = subprocess.run(
         [sys.executable, "-m", "deploy.supervisor", "--config", str(REPO / "deploy/configs/oracle_reach.json"),
@@ -42,7 +42,7 @@ def test_recorded_training_run_decodes_and_weights_verify(tmp_path):
             counts[conn.topic] = counts.get(conn.topic, 0) + 1
             if conn.topic == WEIGHTS:
                 weights.append(msg)
-    # Everything the graph publishes, not only the recorder's default light topics.
+    # Everything the graph publishes: the deploy default records every topic.
     for k in range(2):
         for name in ("env_step", "actions", "env0/joint_states", "env2/joint_states"):
             assert f"/sim{k}/{name}" in topics, sorted(topics)
