@@ -21,6 +21,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.exceptions import InvalidHandle
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -170,8 +172,14 @@ class RecorderNode(PrecontrolNode):
             self.get_logger().info(f"re-subscribed {name} as {profile.reliability.name.lower()}, "
                                    f"{profile.durability.name.lower()} to match its publishers")
         rec.qos = profile
-        rec.subscription = self.create_subscription(
-            rec.msg_type, name, lambda data, info, rec=rec: self.on_message(rec, data, info), profile, raw=True)
+        # No QoS-event handlers (rclpy's default adds two per subscription): each is a Python waitable the
+        # executor visits on every wait, which made up most of the recorder's CPU; the recorder adapts its QoS
+        # to the publishers itself (poll_graph), so an incompatible-QoS warning has nothing to add.
+        holder = []  # the callback drains its own subscription, which exists only once it is created
+        holder.append(self.create_subscription(
+            rec.msg_type, name, lambda data, info: self.on_message(rec, holder[0], data, info), profile, raw=True,
+            event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False)))
+        rec.subscription = holder[0]
 
     def poll_graph(self):
         for name, _ in self.get_topic_names_and_types():
@@ -206,7 +214,21 @@ class RecorderNode(PrecontrolNode):
         self.writer.add_topic(Topic(rec.name, rec.type, offered, type_hash))
         rec.registered = True
 
-    def on_message(self, rec: TopicRecording, data: bytes, info: dict):
+    def on_message(self, rec: TopicRecording, subscription, data: bytes, info: dict):
+        """One message from the executor, then whatever else is queued on its subscription: an executor wait
+        per message was most of the recorder's CPU."""
+        self.record(rec, data, info)
+        for _ in range(self.config.depth):
+            try:
+                with subscription.handle:
+                    taken = subscription.handle.take_message(rec.msg_type, True)
+            except InvalidHandle:  # destroyed (a retired subscription, a topic found unrecordable)
+                return
+            if taken is None:
+                return
+            self.record(rec, *taken)
+
+    def record(self, rec: TopicRecording, data: bytes, info: dict):
         send = info.get("source_timestamp") or 0
         sequence = info.get("publication_sequence_number")
         if send and rec.seen((send, sequence)):
@@ -250,10 +272,21 @@ class RecorderNode(PrecontrolNode):
         super().destroy_node()
 
 
+class BatchingExecutor(SingleThreadedExecutor):
+    """A SingleThreadedExecutor that naps before each wait, so that one wait (in rclpy the costly part: the wait
+    set is rebuilt every time) finds many topics ready; their messages queue meanwhile, up to `depth` each.
+    SingleThreadedExecutor because EventsExecutor cannot call two-argument (message info) callbacks, and the
+    message info is where the send time and the de-duplication key come from."""
+
+    nap_s = 0.01
+
+    def _wait_for_ready_callbacks(self, *args, **kwargs):
+        time.sleep(self.nap_s)
+        yield from super()._wait_for_ready_callbacks(*args, **kwargs)
+
+
 def main(args=None) -> int:
-    # SingleThreadedExecutor: EventsExecutor cannot call two-argument (message info) callbacks, and the
-    # message info is where the send time and the de-duplication key come from.
-    return run_node(RecorderNode, args, executor_type=SingleThreadedExecutor)
+    return run_node(RecorderNode, args, executor_type=BatchingExecutor)
 
 
 if __name__ == "__main__":
