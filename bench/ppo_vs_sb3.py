@@ -1,7 +1,8 @@
 """precontrol's PPO against stable-baselines3's PPO on one task from oracle state, side by side.
 
-Both train on the same vectorised sim env (same envs, same worker processes, torch threads 1 in the trainer
-process) and are evaluated the same way: every --eval-interval env steps, --eval-episodes deterministic
+Both train on the same vectorised sim env (same envs, same worker processes) with their own thread defaults
+(precontrol: 1 torch thread while collecting, 2 in the update, when the workers idle; SB3: torch's default,
+one per core) and are evaluated the same way: every --eval-interval env steps, --eval-episodes deterministic
 episodes on a separate evaluation env (learner.evaluate). Each stops at the first evaluation reaching
 --target success, or at --max-steps. Wall time counts training only (rollouts + updates), not evaluations.
 The two run at the same time in two processes, so that on a shared, noisy machine both see the same load
@@ -15,18 +16,21 @@ sizes (ELU), 4 minibatches x 10 epochs of the same 64 x 32 rollout.
 import argparse
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-import gymnasium
-import numpy as np
-import torch
-from stable_baselines3 import PPO as SB3PPO
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import VecEnv
+# Before torch starts OpenMP: its idle threads must sleep, not spin, on a machine that runs both sides at once.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import gymnasium  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from stable_baselines3 import PPO as SB3PPO  # noqa: E402
+from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
+from stable_baselines3.common.vec_env import VecEnv  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from learner.evaluate import evaluate  # noqa: E402
@@ -170,7 +174,6 @@ def main() -> None:
     args = parser.parse_args()
     figures = {"task": args.task, "num_envs": args.num_envs, "num_workers": args.num_workers, "target": args.target}
     if args.only:
-        torch.set_num_threads(1)
         figures[args.only] = run_precontrol(args) if args.only == "precontrol" else run_sb3(args)
         if args.result_file:  # a child of the side-by-side run: the parent prints the one JSON line
             Path(args.result_file).write_text(json.dumps(figures))

@@ -12,11 +12,11 @@ per-step topic of /sim<k> (env_step, images, embeddings, actions, env<i>/camera/
 should hold every step between its first and last recorded one (steps are keyed by sequence, else header stamp,
 which the sim node makes epoch + sequence x dt), so missing_steps = span - distinct steps recorded; beside it
 the recorder's own sequence-gap loss count (its closing line), MB/s written and the recorder's CPU use.
-Prints one JSON line (goal: with_recorder_vs_without >= 0.95, missing 0). Measured on the shared 2-core machine
-(rounds 2, 40 s): pixels 2 x 8 envs 64x64: 0.968 (~160 env steps/s, 0 missing, recorder ~20 % of a core,
-3.5 MB/s of CDR in (summed from the kept bag), 0.26 MB/s written); oracle 2 x 8 envs: 0.671 (1100-2060 env
-steps/s, 78 and 607 steps missing = the recorder's own count, recorder ~34 % of a core, ~1100-1350 msg/s):
-recording all topics costs this graph a third.
+Prints one JSON line (goal: with_recorder_vs_without >= 0.95, missing 0). Measured on the 2-core machine, quiet
+(rounds 2, 40 s): pixels 2 x 8 envs 64x64: 0.97 (300-320 env steps/s, 0 steps missing of ~35,000 messages
+per bag, recorder 16 % of a core, 0.5 MB/s written); before the recorder stopped visiting QoS-event waitables
+and started draining each ready subscription after a 10 ms nap: 0.931, recorder 30 % of a core. An earlier
+oracle run, 2 x 8 envs, shared machine: 0.671 (1100-2060 env steps/s, ~1100-1350 msg/s, steps missing).
 """
 import argparse
 import json

@@ -67,7 +67,9 @@ class TrainConfig:
     target_success: float = 0.0
     """Stop once a periodic evaluation reaches this success rate; 0: train the whole budget."""
     torch_threads: int = 1
-    """torch threads of the trainer process (the sim workers take the other cores)."""
+    """torch threads of the trainer process while it collects rollouts (the sim workers take the other cores)."""
+    update_threads: int = 2
+    """torch threads of the PPO update: the sim workers idle meanwhile, so their cores are free."""
     resume: str = ""
     """Checkpoint stem to resume from (run_dir/checkpoints/iter_NNNNNN); its configs replace the flags."""
 
@@ -75,7 +77,7 @@ class TrainConfig:
         if self.obs_kind not in ("oracle", "pixels"):
             raise ValueError(f"obs_kind must be 'oracle' or 'pixels', got {self.obs_kind!r}")
         for name in ("num_envs", "num_workers", "horizon", "total_steps", "checkpoint_every", "eval_episodes",
-                     "eval_envs", "torch_threads"):
+                     "eval_envs", "torch_threads", "update_threads"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
         if self.total_steps < self.num_envs * self.horizon:
@@ -240,7 +242,9 @@ def _train_loop(cfg: TrainConfig, ppo: PPO, env, to_policy_obs: PolicyObservatio
             next_value = ppo.actor_critic.value(policy_obs)
         batch = storage.batch(next_value, ppo_cfg.gamma, ppo_cfg.gae_lambda, ppo_cfg.bootstrap_on_timeout)
         collected = time.perf_counter()
+        torch.set_num_threads(cfg.update_threads)
         losses = ppo.update(batch)
+        torch.set_num_threads(cfg.torch_threads)
         elapsed = time.perf_counter() - started
         state["iteration"] += 1
         state["global_step"] += steps_per_iteration

@@ -52,6 +52,9 @@ class TaskEnv:
         self.camera = WristCamera(self.client, self.robot, image_size) if image_size > 0 else None
         self.rng = np.random.default_rng(seed)
         self.home = np.array(robot_spec.home_position)
+        arm_home = self.task.arm_home.get(robot_spec.name)
+        if arm_home is not None:
+            self.home[:len(arm_home)] = arm_home
         self.step_count = 0
         self.success_count = 0
 

@@ -49,6 +49,9 @@ class Task:
     max_episode_length: int
     task_state_dim_per_tip: int
     task_state_dim_fixed: int
+    arm_home: dict[str, tuple[float, ...]] = {}
+    """Arm joint positions at reset by robot name, where the task needs others than the robot's home_position
+    (PixMC, too, starts each task from its own pose); the hand keeps its home."""
 
     def __init__(self, client: int, robot: Robot):
         self.client = client
@@ -95,6 +98,11 @@ class Reach(Task):
     task_state_dim_per_tip = 0
     goal_centres = {"Franka": (0.55, 0.0, 0.7), "Kuka": (0.45, 0.0, 0.65)}
     goal_delta = (0.2, 0.3, 0.2)
+    # The robots' table-facing homes put the wrist camera inside the goal region, looking down: the goal was in
+    # view at 15-30% of resets. Raised and drawn back, the camera pitched 40 (Franka) / 55 (Kuka) degrees
+    # down, it sees 70-98% of the goal region (by reset noise) with the table in front.
+    arm_home = {"Franka": (0.0, -0.912, 0.0, -1.546, 0.0, 1.508, -2.355),
+                "Kuka": (0.0, -0.39, 0.0, -1.22, 0.0, 1.18, 0.0)}
 
     def __init__(self, client, robot):
         super().__init__(client, robot)

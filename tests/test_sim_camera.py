@@ -1,6 +1,7 @@
 """The wrist camera's view (TinyRenderer): fingers at the top, table below, object and goal marker visible."""
 import numpy as np
 import pybullet as pb
+import pytest
 
 from sim import EnvConfig, make_vec_env
 from sim import scene
@@ -42,6 +43,20 @@ def test_goal_marker_is_rendered_where_the_camera_looks():
         assert green[14:18, 14:18].all()  # a 4 cm sphere 0.12 m ahead covers the image centre
         scene.set_pose(e.client, e.task.goal_marker, eye - 0.12 * rotation @ np.array(e.robot.spec.camera_forward))
         assert not colour_masks(e.camera.render())[2].any()  # behind the camera: unseen
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("task", ["FrankaReach", "KukaReach"])
+def test_reach_goal_is_in_view_at_reset(task):
+    """A policy from pixels can only reach a goal it sees: from Reach's home pose the camera looks over the goal
+    region (the table-facing home saw the goal at 15-30% of resets)."""
+    env = make_vec_env(EnvConfig(task=task, num_envs=1, image_size=48, seed=1))
+    try:
+        seen = []
+        for _ in range(12):
+            seen.append(colour_masks(env.reset().image[0])[2].sum() >= 2)
+        assert sum(seen) >= 9, seen
     finally:
         env.close()
 
