@@ -4,10 +4,9 @@
         -p command_joints:="[panda_joint1, ..., panda_joint7]" [-p dry_run:=true]
 
 In: a camera (sensor_msgs/Image, rgb8 or bgr8, any size, SensorData QoS) and /joint_states (by joint name;
-extra joints ignored, missing ones reported). The encoder runs on each new image, in this process, in a
-thread of its own; as soon as an image is embedded (command_on_image), and every command period in between,
-the policy (its mean: deterministic) turns the newest embedding and the newest joint state into a change of the
-joint targets, and nodes/safety.py turns that into a command within every limit, or a hold.
+extra joints ignored, missing ones reported). The encoder runs on each new image, in this process; every
+command period the policy (its mean: deterministic) turns the newest embedding and the newest joint state into
+a change of the joint targets, and nodes/safety.py turns that into a command within every limit, or a hold.
 Out: std_msgs/Float64MultiArray in the controller's joint order (forward_command_controller) or a one-point
 trajectory_msgs/JointTrajectory (joint_trajectory_controller); with dry_run, only to a shadow topic.
 Also: `estop` input (std_msgs/Bool, True latches), services `~/estop` and `~/reset` (std_srvs/Trigger), and a
@@ -16,7 +15,6 @@ JSON status on `~/status` (std_msgs/String): state, input ages, inference latenc
 import array
 import json
 import sys
-import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
@@ -66,14 +64,8 @@ class PolicyNodeConfig:
     command_joints: list[str] = field(default_factory=list)
     """The controller's joints, in its order (robot names); each must be a policy joint. Empty: all of them."""
     rate_hz: float = 0.0
-    """Command rate (never faster); 0: the bundle's control rate, 1/dt (60 Hz for PixMC). At another rate an
-    action keeps its meaning as a target velocity (delta = speed x action x period)."""
-    command_on_image: bool = True
-    """Command as soon as a new image is embedded if a period has passed since the previous command, and
-    restart the period from there: the timer's phase follows the camera, so that an image reaches the robot
-    in its inference time rather than up to a period later. Commands stay a period apart (the safety limits
-    are per period). With the rate at least twice the camera's (60 Hz for a 30 Hz camera) every image is
-    commanded as soon as it is embedded. False: the timer alone, at a fixed phase."""
+    """Command rate (a fixed-rate timer: never faster); 0: the bundle's control rate, 1/dt (60 Hz for PixMC).
+    At another rate an action keeps its meaning as a target velocity (delta = speed x action x period)."""
     dry_run: bool = False
     """Publish only to shadow_topic, never to command_topic (no command publisher is created)."""
     shadow_topic: str = "~/dry_run_commands"
@@ -172,7 +164,6 @@ class PolicyNode(PrecontrolNode):
         self.used_sequence = -1
         self.non_finite_embeddings = 0  # counted by the encoder thread (self.counts belongs to the executor's)
         self.position = self.velocity = self.joint_time = None
-        self.last_command_time: float | None = None
         self.missing_joints: list[str] = []
         self.counts: Counter[str] = Counter()
         self.embed_ms, self.embed_cpu_ms, self.act_ms = deque(maxlen=300), deque(maxlen=300), deque(maxlen=300)
@@ -189,9 +180,7 @@ class PolicyNode(PrecontrolNode):
         self.estop_topic = self.resolve_topic_name(cfg.estop_topic)
         self.create_service(Trigger, "~/estop", self.on_estop_service)
         self.create_service(Trigger, "~/reset", self.on_reset_service)
-        # Commands come from the timer (executor thread) and from new images (encoder thread), one at a time.
-        self.command_lock = threading.Lock()
-        self.command_timer = self.create_timer(1.0 / self.rate_hz, self.on_timer)
+        self.create_timer(1.0 / self.rate_hz, self.on_tick_guarded)
         self.create_timer(1.0 / cfg.status_rate_hz, self.publish_status)
 
     def _limits(self):
@@ -240,8 +229,6 @@ class PolicyNode(PrecontrolNode):
             self.get_logger().error("the encoder produced a non-finite embedding; dropped", throttle_duration_sec=5.0)
             return
         self.embedded = Embedded(embedding, frame.received, frame.stamp, frame.sequence)
-        if self.config.command_on_image:
-            self.on_fresh_image()
 
     def on_joint_state(self, msg: JointState) -> None:
         try:
@@ -284,22 +271,6 @@ class PolicyNode(PrecontrolNode):
         self.act_ms.append(1e3 * (time.perf_counter() - started))
         return previous + self.bundle.action.delta(action, 1.0 / self.rate_hz)[self.command_index]
 
-    def on_fresh_image(self) -> None:
-        """In the encoder thread, with a new embedding: command from it now, unless the previous command was less
-        than a period ago (then the timer's next tick takes it)."""
-        with self.command_lock:
-            if self.last_command_time is not None and time.monotonic() - self.last_command_time < 1.0 / self.rate_hz:
-                return
-            self.command_timer.reset()  # the next tick one full period after this command
-            self.on_tick_guarded()
-
-    def on_timer(self) -> None:
-        with self.command_lock:
-            # A tick that was already due when an image commanded (and restarted the period) is that command.
-            if self.last_command_time is not None and time.monotonic() - self.last_command_time < 0.5 / self.rate_hz:
-                return
-            self.on_tick_guarded()
-
     def on_tick_guarded(self) -> None:
         try:
             self.on_tick()
@@ -312,8 +283,7 @@ class PolicyNode(PrecontrolNode):
         measured = None if self.position is None else self.position[self.command_index]
         embedded = self.current = self.embedded  # one snapshot per tick: the thread may replace it meanwhile
         image_time = None if embedded is None else embedded.received
-        now = time.monotonic()
-        tick = self.commander.tick(now, image_time, self.joint_time, measured, self.propose)
+        tick = self.commander.tick(time.monotonic(), image_time, self.joint_time, measured, self.propose)
         if tick.changed:
             line = f"state {tick.state}" + (f": {tick.reason}" if tick.reason else "")
             if tick.state in (RUNNING, WAITING):  # rclpy wants one severity per call site
@@ -331,7 +301,6 @@ class PolicyNode(PrecontrolNode):
             self.counts["non_finite_blocked"] += 1
             return
         self.counts["commands"] += 1
-        self.last_command_time = now
         message = self.command_message(tick.command)
         if self.trace_publisher is not None and self.config.output == "forward_command":
             # Names the command for ~/trace readers; forward_command_controller ignores the layout.
