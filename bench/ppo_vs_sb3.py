@@ -7,11 +7,12 @@ episodes on a separate evaluation env (learner.evaluate). Each stops at the firs
 --target success, or at --max-steps. Wall time counts training only (rollouts + updates), not evaluations.
 The two run at the same time in two processes, so that on a shared, noisy machine both see the same load
 (once the first is done the other runs on a quieter machine: a bias in favour of the slower one).
-Prints one JSON line: per library the env steps and wall seconds to the target, and the wall-time ratio.
+Prints one JSON line: per library the env steps and wall seconds to the target, and the wall-time ratio;
+with --seeds N, N such runs one after the other (seeds seed .. seed + N - 1) and the ratio of the medians.
 SB3 settings: its defaults (lr 3e-4, clip 0.2, value coefficient 0.5, grad norm 0.5) on MVP's network
 sizes (ELU), 4 minibatches x 10 epochs of the same 64 x 32 rollout.
 
-    nice -n 10 .venv/bin/python bench/ppo_vs_sb3.py
+    nice -n 10 .venv/bin/python bench/ppo_vs_sb3.py [--seeds 3]
 """
 import argparse
 import dataclasses
@@ -168,6 +169,8 @@ def main() -> None:
     parser.add_argument("--eval-envs", type=int, default=25)
     parser.add_argument("--target", type=float, default=0.95)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int, default=1,
+                        help="side-by-side runs with seeds seed, seed + 1, ...: the ratio of the median times")
     parser.add_argument("--only", choices=("precontrol", "sb3"), default=None,
                         help="run one side only (default: both at once, in two processes)")
     parser.add_argument("--result-file", default="", help="with --only: also write the JSON figures here")
@@ -179,18 +182,29 @@ def main() -> None:
             Path(args.result_file).write_text(json.dumps(figures))
             return
     else:
-        figures.update(run_side_by_side())
+        # One seed's steps-to-target swings by 1.5-2x with numerics (threads, fused kernels): medians over seeds.
+        runs = [run_side_by_side(args.seed + k) for k in range(args.seeds)]
+        for side in ("precontrol", "sb3"):
+            figures[side] = runs[0][side] if args.seeds == 1 else {
+                "per_seed": [run[side] for run in runs],
+                "median_train_seconds": float(np.median([run[side]["train_seconds"] for run in runs])),
+                "median_env_steps": float(np.median([run[side]["env_steps"] for run in runs])),
+                "reached": sum(run[side]["reached"] for run in runs)}
+        key = "train_seconds" if args.seeds == 1 else "median_train_seconds"
         # Where SB3 did not reach the target, its figure is the time it had spent: the ratio is an upper bound.
         figures["wall_ratio_precontrol_over_sb3"] = round(
-            figures["precontrol"]["train_seconds"] / max(figures["sb3"]["train_seconds"], 1e-9), 3)
+            figures["precontrol"][key] / max(figures["sb3"][key], 1e-9), 3)
+        if args.seeds > 1:
+            figures["per_seed_ratios"] = [round(r["precontrol"]["train_seconds"] / r["sb3"]["train_seconds"], 3)
+                                          for r in runs]
     print(json.dumps(figures))
 
 
-def run_side_by_side() -> dict:
+def run_side_by_side(seed: int) -> dict:
     """Both libraries at the same time, so that on a shared machine both train under the same load."""
     results = Path(tempfile.mkdtemp(prefix="bench-ppo-vs-sb3-"))
-    children = {side: subprocess.Popen([sys.executable, __file__, *sys.argv[1:], "--only", side,
-                                        "--result-file", str(results / f"{side}.json")])
+    children = {side: subprocess.Popen([sys.executable, __file__, *sys.argv[1:], "--seed", str(seed), "--seeds", "1",
+                                        "--only", side, "--result-file", str(results / f"{side}.json")])
                 for side in ("precontrol", "sb3")}
     for side, child in children.items():
         if child.wait() != 0:
