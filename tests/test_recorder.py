@@ -215,7 +215,11 @@ def test_sigkill_leaves_readable_files_and_recover_makes_them_whole(tmp_path):
     pub = publish(tmp_path, count=200, rate=100.0)
     while pub.stdout.readline().strip() != "publishing":
         assert pub.poll() is None
-    time.sleep(1.2)
+    # Kill once the recorder is into its second file (a fixed delay was too short on a loaded machine).
+    deadline = time.monotonic() + 20.0
+    while len(list(bag_dir.glob("*.mcap"))) < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)
     recorder.kill()
     recorder.wait(timeout=10)
     pub.communicate(timeout=60)
