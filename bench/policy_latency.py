@@ -55,7 +55,7 @@ def stats(values) -> dict:
     return {"p50": round(float(p50), 2), "p99": round(float(p99), 2), "n": len(values)}
 
 
-def measure(bundle: Path, workdir: Path, seconds: float, rate: float, precision: str) -> dict:
+def measure(bundle: Path, workdir: Path, seconds: float, rate: float, precision: str, params: list[str]) -> dict:
     probe = Probe()
     received_ns: dict[int, int] = {}  # command number (layout.data_offset with trace:=true) -> receive time
     probe.node.create_subscription(Float64MultiArray, "/forward_position_controller/commands",
@@ -63,7 +63,7 @@ def measure(bundle: Path, workdir: Path, seconds: float, rate: float, precision:
     traces = probe.record(String, "/policy/trace")
     standin = start_standin(workdir / "standin.log")
     policy = start_policy_node(bundle, workdir / "policy.log", "trace:=true", f"rate_hz:={rate}",
-                               f"precision:={precision}", "status_rate_hz:=2.0", "require_arming:=false")
+                               f"precision:={precision}", "status_rate_hz:=2.0", "require_arming:=false", *params)
     try:
         if not probe.spin_until(lambda: probe.status.get("state") == "running", timeout=180):
             raise RuntimeError(f"policy node did not start:\n{(workdir / 'policy.log').read_text()}")
@@ -71,17 +71,19 @@ def measure(bundle: Path, workdir: Path, seconds: float, rate: float, precision:
         first, commands_before = len(traces), len(received_ns)
         probe.spin_for(seconds)
         commands_per_s = (len(received_ns) - commands_before) / seconds
-        window = [json.loads(m.data) for _, m in traces[first:]]
+        window = [t for t in (json.loads(m.data) for _, m in traces[first:]) if "image_stamp_ns" in t]
         status = probe.status
     finally:
         probe.close()
         stop(policy), stop(standin)
     end_to_end = [(received_ns[t["command"]] - t["image_stamp_ns"]) / 1e6 for t in window
                   if t["command"] in received_ns]
-    return {"end_to_end_ms": stats(end_to_end), "node_image_to_command_ms": stats([t["image_to_command_ms"]
-                                                                                    for t in window]),
+    return {"end_to_end_ms": stats(end_to_end),
+            **{f"node_{k}": stats([t[k] for t in window]) for k in ("image_to_command_ms", "wait_ms", "encode_ms",
+                                                                     "embedded_to_command_ms")},
             "embed_ms": status["inference_ms"]["embed"], "embed_cpu_ms": status["inference_ms"]["embed_cpu"],
             "policy_ms": status["inference_ms"]["policy"], "images_used_per_s": round(len(window) / seconds, 1),
+            "encoder_runtime": status["encoder_runtime"],
             "rate_hz": status["rate_hz"], "commands_per_s": round(commands_per_s, 1),
             "frames_skipped": status["frames_skipped"]}
 
@@ -92,8 +94,11 @@ def main() -> None:
     parser.add_argument("--rate", type=float, default=0.0, help="command rate; 0: the bundle's (60 Hz)")
     parser.add_argument("--precision", default="auto", help="encoder precision: auto, fp32, bf16")
     parser.add_argument("--encoders", nargs="+", default=[DEFAULT_CONFIG, "vit_small_patch16_224"])
+    parser.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
+                        help="another policy node parameter (repeatable), e.g. --param torch_threads:=2")
     args = parser.parse_args()
     results = {"bench": "policy_latency", "camera": "640x480 bgr8 30 Hz", "precision": args.precision,
+               "params": args.param,
                "cpus": os.cpu_count(), "load_average_1min": round(os.getloadavg()[0], 1)}
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.encoders:
@@ -101,7 +106,7 @@ def main() -> None:
             workdir.mkdir()
             source = "random" if name == DEFAULT_CONFIG else random_encoder_file(name, workdir)
             bundle = make_bundle(workdir, encoder_source=source)
-            results[name] = measure(bundle, workdir, args.seconds, args.rate, args.precision)
+            results[name] = measure(bundle, workdir, args.seconds, args.rate, args.precision, args.param)
     results["load_average_1min_after"] = round(os.getloadavg()[0], 1)
     print(json.dumps(results))
 

@@ -34,7 +34,8 @@ from safetensors.torch import load_file, save_file
 
 from learner.actor_critic import ActorCritic, ActorCriticSpec
 from learner.checkpoint import checkpoint_paths, load_policy
-from learner.encoder import IMAGENET_MEAN, IMAGENET_STD, FrozenEncoder, config_from_dict, load_vit
+from learner.encoder import (IMAGENET_MEAN, IMAGENET_STD, FrozenEncoder, config_from_dict,
+                             fastest_single_frame_encoder, load_vit)
 
 FORMAT = "precontrol-policy-bundle"
 FORMAT_VERSION = 1
@@ -277,6 +278,8 @@ class PolicyBundle:
     def __init__(self, bundle_dir: Path, meta: dict, actor_critic: ActorCritic, encoder: FrozenEncoder):
         self.dir, self.meta = bundle_dir, meta
         self.actor_critic, self.encoder = actor_critic, encoder
+        self.encoder_ms_per_frame: dict[str, float] = {}
+        """What load_bundle(runtime="fastest") measured: {runtime: median ms per frame}."""
         obs, act = meta["observation"], meta["action"]
         self.observation = ObservationLayout(tuple(obs["joint_names"]), np.array(obs["lower"], np.float64),
                                              np.array(obs["upper"], np.float64), float(obs["velocity_scale"]))
@@ -337,19 +340,30 @@ def _check_layout(meta: dict) -> None:
         raise BundleError("bundle joint limits have upper <= lower")
 
 
-def load_bundle(bundle_dir: str | Path, precision: str = "auto", device: str | None = None) -> PolicyBundle:
-    """Verify and load a bundle (no network, no pickle). precision/device: as learner.encoder.FrozenEncoder."""
+def load_bundle(bundle_dir: str | Path, precision: str = "auto", device: str | None = None,
+                runtime: str = "torch", threads: int = 1) -> PolicyBundle:
+    """Verify and load a bundle (no network, no pickle). precision, device, runtime, threads: as
+    learner.encoder.FrozenEncoder, and runtime "fastest": the faster for one frame at a time, by measurement
+    (learner.encoder.fastest_single_frame_encoder; its figures in bundle.encoder_ms_per_frame)."""
     bundle_dir = Path(bundle_dir)
     meta = verify_bundle(bundle_dir)
     _check_layout(meta)
     fields = meta["policy"]["actor_critic"]
     actor_critic = ActorCritic(ActorCriticSpec(**{**fields, "hidden_sizes": tuple(fields["hidden_sizes"])}))
     actor_critic.load_state_dict(load_file(str(bundle_dir / POLICY_WEIGHTS)))
-    vit = load_vit(bundle_dir / ENCODER_WEIGHTS, config=config_from_dict(meta["encoder"]["vit_config"]))
-    encoder = FrozenEncoder(vit, precision=precision, device=device)
+    def make_vit():
+        return load_vit(bundle_dir / ENCODER_WEIGHTS, config=config_from_dict(meta["encoder"]["vit_config"]))
+
+    timings = {}
+    if runtime == "fastest":
+        encoder, timings = fastest_single_frame_encoder(make_vit, precision, device, threads)
+    else:
+        encoder = FrozenEncoder(make_vit(), precision=precision, device=device, runtime=runtime, threads=threads)
     if actor_critic.spec.embed_dim != encoder.embed_dim:
         raise BundleError(f"policy expects {actor_critic.spec.embed_dim}-d embeddings, encoder gives {encoder.embed_dim}")
-    return PolicyBundle(bundle_dir, meta, actor_critic.eval(), encoder)
+    bundle = PolicyBundle(bundle_dir, meta, actor_critic.eval(), encoder)
+    bundle.encoder_ms_per_frame = timings
+    return bundle
 
 
 def main(argv: list[str] | None = None) -> int:

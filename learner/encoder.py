@@ -5,7 +5,9 @@ with a fixed-seed random init (MVP's control baseline); a path loads an MVP chec
 safetensors ViT state dict in the same timm layout.
 """
 import json
+import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +23,7 @@ PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 RANDOM_SEED = 0
 """Seed of the "random" encoder, so that every run's random baseline is the same network."""
 
+RUNTIMES = ("torch", "onnxruntime")
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 # Keys that MVP/MAE/timm checkpoints may carry besides the encoder: decoders and classification heads.
@@ -67,19 +70,31 @@ class FrozenEncoder:
     """A ViT in eval mode with frozen weights; encode() runs it under inference_mode.
 
     precision: "auto" (bf16 where native, see default_dtype), "fp32" or "bf16".
+    runtime: "torch", or "onnxruntime": the ViT exported to ONNX (in memory, when built: seconds) and run by ONNX
+    Runtime on CPU in fp32, `threads` threads. That is 2-3x faster than torch for one image at a time (the policy
+    node: per-op overheads dominate), and slower for batches, where torch's bf16 matmuls win.
     """
 
     def __init__(self, vit: VisionTransformer, precision: str = "auto", device: str | torch.device | None = None,
-                 max_batch: int = 64):
+                 max_batch: int = 64, runtime: str = "torch", threads: int = 1):
         if precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
+        if runtime not in RUNTIMES:
+            raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
         self.device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+        if runtime == "onnxruntime" and (self.device.type != "cpu" or precision == "bf16"):
+            raise ValueError(f"runtime 'onnxruntime' runs on CPU in fp32; got device {self.device}, precision "
+                             f"{precision!r} (use runtime 'torch' for those)")
         self.dtype = {"auto": default_dtype(self.device), "fp32": torch.float32, "bf16": torch.bfloat16}[precision]
+        if runtime == "onnxruntime":
+            self.dtype = torch.float32
         # The final norm is kept in fp32 before any cast: the policy trains its own copy from it.
         self._final_norm = {k: v.detach().float().clone() for k, v in vit.norm.state_dict().items()}
         self.vit = vit.to(device=self.device, dtype=self.dtype).eval().requires_grad_(False)
         self.config: ViTConfig = vit.config
         self.max_batch = max_batch
+        self.runtime = runtime
+        self._session = onnx_session(self.vit, threads) if runtime == "onnxruntime" else None
 
     @property
     def embed_dim(self) -> int:
@@ -97,11 +112,55 @@ class FrozenEncoder:
         """images: (N, H, W, 3) uint8 -> (N, D) float32 CLS embeddings before the final norm."""
         with torch.inference_mode():
             x = preprocess(images, self.image_size)
+            if self._session is not None:
+                return self._session.run(None, {"images": x.numpy()})[0]
             out = [
                 self.vit(chunk.to(device=self.device, dtype=self.dtype)).float().cpu()
                 for chunk in x.split(self.max_batch)
             ]
         return torch.cat(out).numpy() if out else np.zeros((0, self.embed_dim), np.float32)
+
+
+def fastest_single_frame_encoder(make_vit: Callable[[], VisionTransformer], precision: str = "auto",
+                                 device: str | torch.device | None = None, threads: int = 1,
+                                 trials: int = 30) -> tuple[FrozenEncoder, dict[str, float]]:
+    """The faster runtime for one frame at a time, by measurement here: torch (at `precision`) and, on CPU,
+    onnxruntime (fp32), each built from a fresh make_vit(). -> (that encoder, {runtime: median ms per frame}).
+    On this project's 2-core machine onnxruntime wins for the CPU default and torch's bf16 for ViT-S/16@224."""
+    candidates = [FrozenEncoder(make_vit(), precision, device, runtime="torch")]
+    if candidates[0].device.type == "cpu":
+        try:
+            candidates.append(FrozenEncoder(make_vit(), "fp32", "cpu", runtime="onnxruntime", threads=threads))
+        except Exception as error:  # an op the exporter does not know: torch it is
+            warnings.warn(f"no onnxruntime encoder ({type(error).__name__}: {str(error)[:300]}); using torch",
+                          stacklevel=2)
+    frame = np.zeros((1, candidates[0].image_size, candidates[0].image_size, 3), np.uint8)
+    times: dict[str, list[float]] = {c.runtime: [] for c in candidates}
+    for _ in range(trials):  # interleaved, so that a busy neighbour slows both alike
+        for c in candidates:
+            started = time.perf_counter()
+            c.encode(frame)
+            times[c.runtime].append(1e3 * (time.perf_counter() - started))
+    medians = {runtime: float(np.median(t[trials // 3:])) for runtime, t in times.items()}  # after warm-up
+    return min(candidates, key=lambda c: medians[c.runtime]), medians
+
+
+def onnx_session(vit: VisionTransformer, threads: int):
+    """An ONNX Runtime session of `vit` (fp32, CPU), exported in memory: images (N, 3, S, S) -> (N, D)."""
+    import onnxruntime  # imported here: only this runtime needs it, and it loads in about a second
+
+    size = vit.config.image_size
+    with warnings.catch_warnings():  # the exporter's notes on its own internals, not about this model
+        warnings.simplefilter("ignore")
+        program = torch.onnx.export(vit, (torch.zeros(2, 3, size, size),), dynamo=True, verbose=False,
+                                    input_names=["images"], output_names=["embeddings"],
+                                    dynamic_shapes={"x": {0: torch.export.Dim("batch")}})
+    options = onnxruntime.SessionOptions()
+    options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+    # Idle pool threads must sleep, not spin: this machine's cores are shared with the rest of the node.
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return onnxruntime.InferenceSession(program.model_proto.SerializeToString(), options,
+                                        providers=["CPUExecutionProvider"])
 
 
 def config_from_dict(d: dict) -> ViTConfig:
@@ -220,7 +279,8 @@ def load_vit(source: str | Path = "default", config: str | ViTConfig | None = No
 
 
 def load_encoder(source: str | Path = "default", config: str | ViTConfig | None = None, precision: str = "auto",
-                 device: str | torch.device | None = None) -> FrozenEncoder:
+                 device: str | torch.device | None = None, runtime: str = "torch") -> FrozenEncoder:
     """"default" (the shipped MAE encoder), "random" (fixed-seed init of config, default DEFAULT_CONFIG) or a
-    checkpoint path. config: a name in VIT_CONFIGS or a ViTConfig, for checkpoints without a side-car JSON."""
-    return FrozenEncoder(load_vit(source, config), precision=precision, device=device)
+    checkpoint path. config: a name in VIT_CONFIGS or a ViTConfig, for checkpoints without a side-car JSON.
+    precision, device, runtime: as FrozenEncoder."""
+    return FrozenEncoder(load_vit(source, config), precision=precision, device=device, runtime=runtime)

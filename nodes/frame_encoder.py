@@ -1,18 +1,15 @@
 """The policy node's encoder thread: the newest camera frame in, its embedding out, off the command timer's thread.
 
 A frame that arrives while the encoder is busy replaces the waiting one (counted in `skipped`), so the policy
-always sees the newest image and the watchdog sees how old it is; the thread runs at a lower CPU priority than
-the rest of the process, so that under contention the fixed-rate command timer wins.
+always sees the newest image and the watchdog sees how old it is.
 """
-import os
+import statistics
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-
-ENCODER_NICENESS = 3
-"""How much nicer (lower CPU priority) the encoder thread is than the command thread (Linux)."""
 
 
 @dataclass(frozen=True)
@@ -33,16 +30,23 @@ class Embedded:
     received: float
     stamp: object
     sequence: int
+    started: float
+    """time.monotonic() when the encoder took the frame (received -> started: its wait for the encoder)."""
+    finished: float
+    """time.monotonic() when its embedding was ready."""
 
 
 class EncoderWorker:
-    """Runs the encoder on the newest camera frame in a thread of its own, so that the fixed-rate command timer
-    never waits for inference; a frame that arrives while the encoder is busy replaces the waiting one (counted
-    in `skipped`): the policy always sees the newest image, and the watchdog sees how old it is."""
+    """Runs the encoder on the newest camera frame in a thread of its own, so that the command timer never waits
+    for inference; a frame that arrives while the encoder is busy replaces the waiting one (counted in
+    `skipped`): the policy always sees the newest image, and the watchdog sees how old it is. on_done(embedded,
+    seconds, cpu_seconds) runs in this thread."""
 
     def __init__(self, embed, on_done, logger):
         self.embed, self.on_done, self.logger = embed, on_done, logger
         self.pending: Frame | None = None
+        self.encoding_since: float | None = None  # time.monotonic() when the frame in hand was taken
+        self.recent_seconds: deque[float] = deque(maxlen=31)
         self.sequence = 0
         self.skipped = 0
         self.condition = threading.Condition()
@@ -58,28 +62,39 @@ class EncoderWorker:
             self.pending = Frame(pixels, bgr, stamp, received, self.sequence)
             self.condition.notify()
 
+    def ready_within(self, seconds: float) -> bool:
+        """Whether an embedding newer than the last one is expected within `seconds`: a frame is waiting or being
+        encoded, and (by the recent encoding times) will be done by then."""
+        since, pending = self.encoding_since, self.pending
+        if since is None and pending is None:
+            return False
+        typical = statistics.median(self.recent_seconds) if self.recent_seconds else 0.0
+        start = since if since is not None else time.monotonic()
+        return start + typical - time.monotonic() <= seconds
+
     def _run(self) -> None:
-        # Under CPU contention the command timer must win over the encoder: a late image only ages (and the
-        # watchdog sees it), a late command period is a robot that is not being told to hold.
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
-                           min(19, os.getpriority(os.PRIO_PROCESS, 0) + ENCODER_NICENESS))
-        except (AttributeError, OSError):  # not Linux: threads share the process priority
-            pass
         while True:
             with self.condition:
                 self.condition.wait_for(lambda: self.pending is not None or self.closed)
                 if self.closed:
                     return
                 frame, self.pending = self.pending, None
+                self.encoding_since = time.monotonic()
             started, cpu_started = time.perf_counter(), time.thread_time()
             try:
                 embedding = self.embed(frame.pixels, frame.bgr)
             except Exception as error:  # a frame the encoder cannot take must not end the thread
+                self.encoding_since = None
                 self.logger.error(f"encoder failed on a frame: {type(error).__name__}: {error}",
                                   throttle_duration_sec=5.0)
                 continue
-            self.on_done(frame, embedding, time.perf_counter() - started, time.thread_time() - cpu_started)
+            seconds = time.perf_counter() - started
+            self.recent_seconds.append(seconds)
+            try:
+                self.on_done(Embedded(embedding, frame.received, frame.stamp, frame.sequence, self.encoding_since,
+                                  time.monotonic()), seconds, time.thread_time() - cpu_started)
+            finally:  # only now: a command tick in between must see that this frame is about to be used
+                self.encoding_since = None
 
     def close(self) -> None:
         with self.condition:

@@ -4,9 +4,12 @@
         -p command_joints:="[panda_joint1, ..., panda_joint7]" [-p dry_run:=true]
 
 In: a camera (sensor_msgs/Image, rgb8 or bgr8, any size, SensorData QoS) and /joint_states (by joint name;
-extra joints ignored, missing ones reported). The encoder runs on each new image, in this process; every
-command period the policy (its mean: deterministic) turns the newest embedding and the newest joint state into
-a change of the joint targets, and nodes/safety.py turns that into a command within every limit, or a hold.
+extra joints ignored, missing ones reported). The encoder runs on each new image, in this process, and the
+policy (its mean: deterministic) turns the newest embedding and the newest joint state into a change of the
+joint targets, which nodes/safety.py turns into a command within every limit, or a hold. Commands follow the
+camera: a frame is acted on as soon as it is encoded (when at least min_period_fraction of a period has passed
+since the last command), and a timer at rate_hz commands in between, so that a camera slower than the rate
+still gets rate_hz commands, each within the limits for the time since the previous one.
 Out: std_msgs/Float64MultiArray in the controller's joint order (forward_command_controller) or a one-point
 trajectory_msgs/JointTrajectory (joint_trajectory_controller); with dry_run, only to a shadow topic.
 Also: `estop` input (std_msgs/Bool, True latches), services `~/estop` and `~/reset` (std_srvs/Trigger), and a
@@ -15,9 +18,10 @@ JSON status on `~/status` (std_msgs/String): state, input ages, inference latenc
 import array
 import json
 import sys
+import threading
 import time
 from collections import Counter, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -32,12 +36,15 @@ from learner.bundle import load_bundle
 from msgs_py.image import image_to_numpy
 from msgs_py.joints import joint_arrays
 from nodes.base import PrecontrolNode, run_node
-from nodes.frame_encoder import Embedded, EncoderWorker, Frame
+from nodes.frame_encoder import Embedded, EncoderWorker
 from nodes.safety import RUNNING, WAITING, CommandGate, SafeCommander, make_limits
 
 OUTPUTS = ("forward_command", "joint_trajectory")
 ENCODINGS = ("rgb8", "bgr8")
 GIL_SWITCH_INTERVAL_S = 0.0005
+FRAME_COMMAND_SPACING = 0.8
+"""Periods between two commands that frames trigger, at least: a camera faster than rate_hz does not speed the
+commands up (frame commands come at most 1.25 x rate_hz; the timer waits for them)."""
 NOT_ARMED = "not armed: call ~/reset (std_srvs/Trigger) to start the policy"
 # Commands must arrive: reliable (readers of either reliability match a reliable writer).
 RELIABLE = QoSProfile(depth=10)
@@ -64,8 +71,13 @@ class PolicyNodeConfig:
     command_joints: list[str] = field(default_factory=list)
     """The controller's joints, in its order (robot names); each must be a policy joint. Empty: all of them."""
     rate_hz: float = 0.0
-    """Command rate (a fixed-rate timer: never faster); 0: the bundle's control rate, 1/dt (60 Hz for PixMC).
-    At another rate an action keeps its meaning as a target velocity (delta = speed x action x period)."""
+    """Command rate; 0: the bundle's control rate, 1/dt (60 Hz for PixMC). An action keeps its meaning as a
+    target velocity at any rate: delta = speed x action x the time since the previous command."""
+    min_period_fraction: float = 0.5
+    """No two commands closer than this fraction of 1/rate_hz (the rate limiter). A newly encoded frame is acted
+    on at once if that much of a period has passed since the last command (and 0.8 of one since the last frame
+    did so), else at the next tick; the limits scale to the time since the previous command. 1.0: commands on
+    the fixed-rate timer only, whose wait (up to a period) adds to the latency."""
     dry_run: bool = False
     """Publish only to shadow_topic, never to command_topic (no command publisher is created)."""
     shadow_topic: str = "~/dry_run_commands"
@@ -108,10 +120,15 @@ class PolicyNodeConfig:
     device: str = "cpu"
     """Torch device for the encoder ("cpu", "cuda")."""
     torch_threads: int = 1
-    """Torch CPU threads for inference."""
+    """CPU threads for inference (torch, and the encoder's ONNX Runtime)."""
+    encoder_runtime: str = "fastest"
+    """"fastest": whichever of the two below encodes a frame faster here, measured at start-up (seconds);
+    "onnxruntime" (CPU, fp32; on this project's 2-core machine 1.5x faster than torch for the CPU default) or
+    "torch" (at `precision`; bf16 wins for ViT-S/16@224 on CPU, and the one for a GPU)."""
     trace: bool = False
-    """Publish ~/trace (JSON per first command from each image: its number and the image stamp), for
-    bench/policy_latency.py; Float64MultiArray commands then carry their number in layout.data_offset."""
+    """Publish ~/trace, a JSON per command: its number, the fraction of a period since the previous one and, for
+    the first command from each image, that image's stamp and age (bench/policy_latency.py, the tests);
+    Float64MultiArray commands then carry their number in layout.data_offset."""
 
 
 def percentiles(values) -> dict[str, float]:
@@ -136,8 +153,12 @@ class PolicyNode(PrecontrolNode):
         # Every torch op releases and retakes the GIL; with the encoder thread busy, each retake may wait a whole
         # switch interval (5 ms by default), which made command periods late under load. 0.5 ms bounds that.
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-        self.bundle = load_bundle(cfg.bundle, precision=cfg.precision, device=cfg.device)
+        if not 0.0 < cfg.min_period_fraction <= 1.0:
+            raise ValueError(f"parameter 'min_period_fraction' must be in (0, 1], got {cfg.min_period_fraction}")
+        self.bundle = load_bundle(cfg.bundle, precision=cfg.precision, device=cfg.device,
+                                  runtime=cfg.encoder_runtime, threads=cfg.torch_threads)
         self.get_logger().info(self.bundle.summary())
+        self.warm_up_encoder()
         joints = self.robot_joints = tuple(cfg.robot_joints) or self.bundle.joint_names
         if len(joints) != len(self.bundle.joint_names) or len(set(joints)) != len(joints):
             raise ValueError(f"parameter 'robot_joints' needs {len(self.bundle.joint_names)} distinct names, one per "
@@ -149,7 +170,7 @@ class PolicyNode(PrecontrolNode):
         self.command_index = np.array([joints.index(j) for j in self.command_joints], np.intp)
         self.rate_hz = cfg.rate_hz or 1.0 / self.bundle.action.dt
         self.commander = SafeCommander(self._limits(), CommandGate(cfg.image_timeout, cfg.joint_timeout,
-                                                                           cfg.latch_watchdog))
+                                                                   cfg.latch_watchdog), cfg.min_period_fraction)
         if cfg.require_arming:
             self.commander.gate.estop(NOT_ARMED)
         lim = self.commander.filter.limits
@@ -161,6 +182,10 @@ class PolicyNode(PrecontrolNode):
             f"{lim.max_tracking_error}, timeouts: camera {cfg.image_timeout} s, joints {cfg.joint_timeout} s")
 
         self.embedded: Embedded | None = None  # replaced whole by the encoder thread, read by the timer
+        # Commands come from the timer (executor thread) and from newly encoded frames (encoder thread).
+        self.command_lock = threading.Lock()
+        self.last_command_time = self.last_frame_command_time = -float("inf")
+        self.fraction = 1.0  # of a period since the previous command: the command being computed
         self.used_sequence = -1
         self.non_finite_embeddings = 0  # counted by the encoder thread (self.counts belongs to the executor's)
         self.position = self.velocity = self.joint_time = None
@@ -180,7 +205,7 @@ class PolicyNode(PrecontrolNode):
         self.estop_topic = self.resolve_topic_name(cfg.estop_topic)
         self.create_service(Trigger, "~/estop", self.on_estop_service)
         self.create_service(Trigger, "~/reset", self.on_reset_service)
-        self.create_timer(1.0 / self.rate_hz, self.on_tick_guarded)
+        self.command_timer = self.create_timer(1.0 / self.rate_hz, lambda: self.command(from_frame=False))
         self.create_timer(1.0 / cfg.status_rate_hz, self.publish_status)
 
     def _limits(self):
@@ -204,8 +229,17 @@ class PolicyNode(PrecontrolNode):
         new_upper = np.minimum(limits.upper, cfg.upper_limits) if cfg.upper_limits else limits.upper
         if np.any(new_upper <= new_lower):
             raise ValueError(f"position limits leave no room: lower {new_lower.tolist()}, upper {new_upper.tolist()}")
-        return type(limits)(limits.names, new_lower, new_upper, limits.max_step, limits.max_step_change,
-                            limits.max_tracking_error)
+        return replace(limits, lower=new_lower, upper=new_upper)
+
+    def warm_up_encoder(self) -> None:
+        """One frame through the encoder before any input arrives, so that the first camera frame does not pay
+        for the runtime's first-call set-up."""
+        size, started = self.bundle.encoder.image_size, time.perf_counter()
+        self.bundle.embed(np.zeros((size, size, 3), np.uint8))
+        measured = ", ".join(f"{k} {v:.1f} ms" for k, v in self.bundle.encoder_ms_per_frame.items())
+        self.get_logger().info(f"encoder runtime {self.bundle.encoder.runtime}"
+                               + (f" (per frame here: {measured})" if measured else "")
+                               + f"; first frame {1e3 * (time.perf_counter() - started):.0f} ms")
 
     # ------------------------------------------------------------------------------------------ inputs
 
@@ -220,15 +254,17 @@ class PolicyNode(PrecontrolNode):
         self.encoder_worker.submit(pixels, msg.encoding == "bgr8", msg.header.stamp, time.monotonic())
         self.counts["images"] += 1
 
-    def on_embedding(self, frame: Frame, embedding: np.ndarray, seconds: float, cpu_seconds: float) -> None:
+    def on_embedding(self, embedded: Embedded, seconds: float, cpu_seconds: float) -> None:
         """Called by the encoder thread with each finished embedding (wall and this thread's CPU time)."""
         self.embed_ms.append(1e3 * seconds)
         self.embed_cpu_ms.append(1e3 * cpu_seconds)
-        if not np.all(np.isfinite(embedding)):  # the watchdog holds on the previous one going stale
+        if not np.all(np.isfinite(embedded.embedding)):  # the watchdog holds on the previous one going stale
             self.non_finite_embeddings += 1
             self.get_logger().error("the encoder produced a non-finite embedding; dropped", throttle_duration_sec=5.0)
             return
-        self.embedded = Embedded(embedding, frame.received, frame.stamp, frame.sequence)
+        self.embedded = embedded
+        if self.config.min_period_fraction < 1.0:
+            self.command(from_frame=True)
 
     def on_joint_state(self, msg: JointState) -> None:
         try:
@@ -269,7 +305,37 @@ class PolicyNode(PrecontrolNode):
         started = time.perf_counter()
         action = self.bundle.act(self.current.embedding, self.position, self.velocity)
         self.act_ms.append(1e3 * (time.perf_counter() - started))
-        return previous + self.bundle.action.delta(action, 1.0 / self.rate_hz)[self.command_index]
+        return previous + self.bundle.action.delta(action, self.fraction / self.rate_hz)[self.command_index]
+
+    def command(self, from_frame: bool) -> None:
+        """Command now, from a newly encoded frame (encoder thread) or the timer, if the rate limiter allows.
+
+        A frame goes at once when min_period_fraction of a period has passed since the last command and
+        FRAME_COMMAND_SPACING since the last frame's, and restarts the timer, which so falls in step with the
+        camera. The timer waits for a frame that is about to be ready
+        (by the recent encoding times), once: its own tick would act on the previous frame. With
+        min_period_fraction 1, only the timer commands, a period at a time."""
+        with self.command_lock:
+            minimum = self.config.min_period_fraction
+            if minimum == 1.0:
+                self.fraction = 1.0
+                self.on_tick_guarded()
+                return
+            period, now = 1.0 / self.rate_hz, time.monotonic()
+            elapsed = now - self.last_command_time
+            if elapsed < minimum * period:  # for the timer: a frame's command went after this tick was due
+                return
+            if from_frame:
+                if now - self.last_frame_command_time < FRAME_COMMAND_SPACING * period:
+                    return
+                self.last_frame_command_time = now
+                self.command_timer.reset()  # the next tick a period from now: in step with the camera
+            elif elapsed < 1.5 * period and self.encoder_worker.ready_within(0.5 * period):
+                self.counts["ticks_waiting_for_frame"] += 1
+                return
+            self.fraction = min(1.0, max(minimum, elapsed / period))
+            self.last_command_time = now  # the start of this command: the limiter's clock
+            self.on_tick_guarded()
 
     def on_tick_guarded(self) -> None:
         try:
@@ -283,7 +349,8 @@ class PolicyNode(PrecontrolNode):
         measured = None if self.position is None else self.position[self.command_index]
         embedded = self.current = self.embedded  # one snapshot per tick: the thread may replace it meanwhile
         image_time = None if embedded is None else embedded.received
-        tick = self.commander.tick(time.monotonic(), image_time, self.joint_time, measured, self.propose)
+        tick = self.commander.tick(time.monotonic(), image_time, self.joint_time, measured, self.propose,
+                                   self.fraction)
         if tick.changed:
             line = f"state {tick.state}" + (f": {tick.reason}" if tick.reason else "")
             if tick.state in (RUNNING, WAITING):  # rclpy wants one severity per call site
@@ -306,13 +373,18 @@ class PolicyNode(PrecontrolNode):
             # Names the command for ~/trace readers; forward_command_controller ignores the layout.
             message.layout.data_offset = self.counts["commands"] % 2**32
         self.command_publisher.publish(message)
+        trace = {"command": self.counts["commands"], "fraction": self.fraction, "published_ns": time.time_ns()}
         if tick.state == RUNNING and embedded.sequence != self.used_sequence:
             self.used_sequence = embedded.sequence
-            if self.trace_publisher is not None:  # the first command computed from this image
-                self.trace_publisher.publish(String(data=json.dumps({
-                    "command": self.counts["commands"], "published_ns": time.time_ns(),
-                    "image_stamp_ns": embedded.stamp.sec * 10**9 + embedded.stamp.nanosec,
-                    "image_to_command_ms": 1e3 * (time.monotonic() - embedded.received)})))
+            now = time.monotonic()
+            trace.update(image_stamp_ns=embedded.stamp.sec * 10**9 + embedded.stamp.nanosec,
+                         image_to_command_ms=1e3 * (now - embedded.received),
+                         # where that time went: waiting for the encoder, encoding, waiting for a command slot
+                         wait_ms=1e3 * (embedded.started - embedded.received),
+                         encode_ms=1e3 * (embedded.finished - embedded.started),
+                         embedded_to_command_ms=1e3 * (now - embedded.finished))
+        if self.trace_publisher is not None:
+            self.trace_publisher.publish(String(data=json.dumps(trace)))
 
     def command_message(self, command: np.ndarray):
         if self.config.output == "forward_command":
@@ -336,6 +408,7 @@ class PolicyNode(PrecontrolNode):
             "estop_input": commander.gate.estop_input, "estop_latched": commander.gate.estop_reason is not None,
             "estop_publishers": self.count_publishers(self.estop_topic),
             # embed_cpu: the encoder thread's own CPU time, what embed would be on an otherwise idle core.
+            "encoder_runtime": self.bundle.encoder.runtime,
             "inference_ms": {"embed": percentiles(self.embed_ms), "embed_cpu": percentiles(self.embed_cpu_ms),
                              "policy": percentiles(self.act_ms)},
             "limit_hits": dict(commander.filter.hits), "counts": {**self.counts, **commander.counts},

@@ -86,22 +86,38 @@ class SafetyFilter:
     the edge of the allowed window, position limits and tracking error together, the step shrinks so that the
     acceleration limit can still stop the joint there), and a final clamp to the window. Steps go from the previous command towards the clamped target, so a robot that
     starts outside the (margin-shrunk) limits is walked back at the velocity limit, never jumped.
+
+    A command may come before a full period has passed (the policy node acts on a camera frame as soon as it
+    is encoded): `fraction` of a period, at least `min_fraction`. The limits then apply to the command's rate,
+    its change per full period, and the command moves by that rate x fraction: velocity x elapsed time, and a
+    velocity change of at most acceleration x elapsed time. Braking is planned with min_fraction x the
+    acceleration limit, so that commands at any mix of fractions can follow the braking curve within the
+    acceleration limit (it starts braking earlier: by up to 1 / min_fraction x the distance). With min_fraction
+    1 this is the plain per-period filter.
     """
 
-    def __init__(self, limits: JointLimits):
+    def __init__(self, limits: JointLimits, min_fraction: float = 1.0):
+        if not 0.0 < min_fraction <= 1.0:
+            raise ValueError(f"min_fraction must be in (0, 1], got {min_fraction}")
         self.limits = limits
+        self.min_fraction = min_fraction
         self.previous: np.ndarray | None = None
-        self.previous_step = np.zeros(len(limits.names))
+        self.previous_rate = np.zeros(len(limits.names))
+        """The previous command's change per full period (velocity x period)."""
         self.hits: Counter[str] = Counter()
 
     def start(self, position: np.ndarray) -> None:
         """Continue from `position` (the last command or the measured position) at rest."""
         self.previous = np.array(position, np.float64)
-        self.previous_step = np.zeros(len(self.limits.names))
+        self.previous_rate = np.zeros(len(self.limits.names))
 
-    def __call__(self, desired: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    def __call__(self, desired: np.ndarray, measured: np.ndarray, fraction: float = 1.0) -> np.ndarray:
+        """desired, measured: (J,) -> (J,) command; fraction: of a command period since the previous command,
+        in [min_fraction, 1] (a longer gap counts as one period: the limits never grow with a late command)."""
         if self.previous is None:
             raise RuntimeError("SafetyFilter.start() must be called before the first command")
+        if not self.min_fraction <= fraction <= 1.0:
+            raise ValueError(f"fraction of a command period must be in [{self.min_fraction}, 1], got {fraction}")
         lim, previous = self.limits, self.previous
         # The allowed window: the position limits, narrowed to the tracking error around the measured position
         # (never empty: a robot outside its limits gets the nearest limit).
@@ -111,20 +127,22 @@ class SafetyFilter:
         self._count("tracking", target, desired)
         clamped = np.clip(target, low, high)
         self._count("position", clamped, target)
-        wanted = clamped - previous
-        step = np.clip(wanted, self.previous_step - lim.max_step_change, self.previous_step + lim.max_step_change)
-        self._count("acceleration", step, wanted)
-        limited = np.clip(step, -lim.max_step, lim.max_step)
-        self._count("velocity", limited, step)
+        wanted = (clamped - previous) / fraction
+        change = lim.max_step_change * fraction
+        rate = np.clip(wanted, self.previous_rate - change, self.previous_rate + change)
+        self._count("acceleration", rate, wanted)
+        limited = np.clip(rate, -lim.max_step, lim.max_step)
+        self._count("velocity", limited, rate)
         if np.all(np.isfinite(lim.max_step_change)):
-            braked = np.clip(limited, -max_braking_step(previous - low, lim.max_step_change),
-                             max_braking_step(high - previous, lim.max_step_change))
+            braking = lim.max_step_change * self.min_fraction
+            braked = np.clip(limited, -max_braking_step(previous - low, braking),
+                             max_braking_step(high - previous, braking))
             self._count("braking", braked, limited)
             limited = braked
         # The window has the last word (never further out than the previous command was), even where that
         # takes more than the acceleration limit: the window moved (the measured position jumped).
-        command = np.clip(previous + limited, np.minimum(low, previous), np.maximum(high, previous))
-        self.previous, self.previous_step = command, command - previous
+        command = np.clip(previous + limited * fraction, np.minimum(low, previous), np.maximum(high, previous))
+        self.previous, self.previous_rate = command, (command - previous) / fraction
         return command
 
     def _count(self, kind: str, after: np.ndarray, before: np.ndarray) -> None:
@@ -210,17 +228,18 @@ class SafeCommander:
     hold began, every period, so the arm stays where it was. Leaving a hold continues from the held position.
     """
 
-    def __init__(self, limits: JointLimits, gate: CommandGate):
-        self.filter = SafetyFilter(limits)
+    def __init__(self, limits: JointLimits, gate: CommandGate, min_fraction: float = 1.0):
+        self.filter = SafetyFilter(limits, min_fraction)
         self.gate = gate
         self.hold_position: np.ndarray | None = None
         self.state, self.reason = WAITING, ""
         self.counts: Counter[str] = Counter()
 
     def tick(self, now: float, image_time: float | None, joint_time: float | None, measured: np.ndarray | None,
-             propose: Callable[[np.ndarray], np.ndarray]) -> Tick:
+             propose: Callable[[np.ndarray], np.ndarray], fraction: float = 1.0) -> Tick:
         """measured: (J,) latest joint positions (command order) or None; propose(previous command) -> desired
-        (J,) target, may raise or return non-finite values (both hold)."""
+        (J,) target, may raise or return non-finite values (both hold); fraction: of a command period since
+        the previous command (SafetyFilter)."""
         state, reason = self.gate.evaluate(now, image_time, joint_time)
         command = None
         if state == RUNNING:
@@ -228,7 +247,7 @@ class SafeCommander:
                 self.filter.start(self.hold_position if self.hold_position is not None else measured)
             try:
                 desired = np.asarray(propose(self.filter.previous), np.float64)
-                command = self.filter(desired, measured) if np.all(np.isfinite(desired)) else None
+                command = self.filter(desired, measured, fraction) if np.all(np.isfinite(desired)) else None
                 if command is not None and not np.all(np.isfinite(command)):
                     command = None
                 if command is None:

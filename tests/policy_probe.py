@@ -61,6 +61,7 @@ class Probe:
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.commands: list[tuple[float, np.ndarray]] = []
+        self.command_numbers: list[int] = []  # the node's numbers for them, with trace:=true (Float64MultiArray)
         self.joints: dict[str, float] = {}
         self.status: dict = {}
         self.statuses: list[dict] = []
@@ -86,6 +87,7 @@ class Probe:
     def _on_command(self, msg) -> None:
         data = msg.points[0].positions if hasattr(msg, "points") else msg.data
         self.commands.append((time.monotonic(), np.array(data, np.float64)))
+        self.command_numbers.append(msg.layout.data_offset if hasattr(msg, "layout") else None)
 
     def _on_joints(self, msg: JointState) -> None:
         self.joints = dict(zip(msg.name, msg.position))

@@ -127,6 +127,19 @@ def test_precision_and_device_choice():
         FrozenEncoder(VisionTransformer(VIT_CONFIGS["vit_tiny_patch16_64"]), precision="fp16")
 
 
+def test_onnxruntime_runtime_matches_torch_fp32(frames):
+    """The policy node's runtime: the same ViT exported to ONNX gives torch's fp32 embeddings, at any batch."""
+    vit = load_encoder("default", precision="fp32", device="cpu").vit
+    reference = FrozenEncoder(vit, precision="fp32", device="cpu")
+    onnx = FrozenEncoder(vit, precision="auto", device="cpu", runtime="onnxruntime")
+    for batch in (frames[:1], frames[:5]):
+        np.testing.assert_allclose(onnx.encode(batch), reference.encode(batch), atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match="onnxruntime"):
+        FrozenEncoder(vit, precision="bf16", device="cpu", runtime="onnxruntime")
+    with pytest.raises(ValueError, match="runtime"):
+        FrozenEncoder(vit, runtime="tensorrt")
+
+
 def test_shipped_default_and_its_manifest(frames):
     from learner.encoder import DEFAULT_CONFIG, PRETRAINED_DIR
 

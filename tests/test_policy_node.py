@@ -10,7 +10,8 @@ import json
 
 import numpy as np
 import pytest
-from std_msgs.msg import Bool
+from rclpy.qos import QoSProfile
+from std_msgs.msg import Bool, String
 from std_srvs.srv import SetBool, Trigger
 
 from policy_fixtures import make_bundle
@@ -19,6 +20,7 @@ from policy_probe import Probe, start_policy_node, start_standin, stop
 ARM = [f"panda_joint{i}" for i in range(1, 8)]
 CONTROLLER = ARM[::-1]          # the stand-in's controller order: joint7 first
 RATE = 30.0
+MIN_PERIOD_FRACTION = 0.5  # the node's default
 MAX_VELOCITY = 0.5
 MAX_ACCELERATION = 2.0
 MARGIN = 0.03
@@ -36,8 +38,9 @@ def graph(tmp_path_factory):
                                f"rate_hz:={RATE}", f"max_velocity:={MAX_VELOCITY}",
                                f"max_acceleration:={MAX_ACCELERATION}", f"limit_margin:={MARGIN}",
                                f"image_timeout:={IMAGE_TIMEOUT}", "status_rate_hz:=10.0",
-                               "require_arming:=false")
+                               "require_arming:=false", "trace:=true")
     probe = Probe()
+    probe.traces = probe.record(String, "/policy/trace", QoSProfile(depth=1000))
     meta = json.loads((bundle / "bundle.json").read_text())
     try:
         yield probe, meta, tmp, policy
@@ -78,8 +81,9 @@ def test_commands_rate_order_limits_hold_and_estop(graph):
     window = [(t, c) for t, c in probe.commands if t >= start + 0.5]
     duration = window[-1][0] - window[0][0]
     rate = (len(window) - 1) / duration
-    # Never faster; under heavy CPU contention a late timer skips a period, so a little slower is allowed.
-    assert RATE * 0.7 <= rate <= RATE * 1.02, f"{rate:.1f} commands/s, configured {RATE}"
+    # Following the 30 Hz camera, never much faster; under heavy CPU contention a late timer skips a period, so
+    # a little slower is allowed.
+    assert RATE * 0.7 <= rate <= RATE * 1.05, f"{rate:.1f} commands/s, configured {RATE}"
     assert "holds" not in probe.status["counts"], f"the node held while running: {probe.status}"
     commands = np.array([c for _, c in probe.commands])
     assert commands.shape[1] == 7
@@ -87,9 +91,23 @@ def test_commands_rate_order_limits_hold_and_estop(graph):
     outside = np.argwhere((commands < lower - 1e-9) | (commands > upper + 1e-9))
     assert outside.size == 0, f"commands outside the limits at (command, joint) {outside[:5].tolist()}: " \
         f"{[commands[i, j] for i, j in outside[:5]]}"
-    steps = np.diff(commands, axis=0)
+    # Commands follow the camera, so they come a fraction f <= 1 of a period apart (never less than the rate
+    # limiter's): each step is within velocity x f / RATE, each change of velocity within acceleration x f / RATE.
+    fraction = {t["command"]: t["fraction"] for t in (json.loads(m.data) for _, m in probe.traces)}
+    numbers = probe.command_numbers[:len(commands)]
+    steps, rates, changes = [], [], []
+    for k in range(1, len(commands)):
+        if numbers[k] - numbers[k - 1] == 1 and numbers[k] in fraction:
+            steps.append(commands[k] - commands[k - 1])
+            rates.append(steps[-1] / fraction[numbers[k]])
+            if k >= 2 and numbers[k - 1] - numbers[k - 2] == 1 and numbers[k - 1] in fraction:
+                previous_rate = (commands[k - 1] - commands[k - 2]) / fraction[numbers[k - 1]]
+                changes.append((rates[-1] - previous_rate) / fraction[numbers[k]])
+    assert len(changes) > 0.8 * len(commands), f"{len(changes)} of {len(commands)} commands checked"
+    assert min(fraction[n] for n in numbers[1:] if n in fraction) >= MIN_PERIOD_FRACTION - 1e-9
     assert np.max(np.abs(steps)) <= MAX_VELOCITY / RATE + 1e-9
-    assert np.max(np.abs(np.diff(steps, axis=0))) <= MAX_ACCELERATION / RATE ** 2 + 1e-9
+    assert np.max(np.abs(rates)) <= MAX_VELOCITY / RATE + 1e-9
+    assert np.max(np.abs(changes)) <= MAX_ACCELERATION / RATE ** 2 + 1e-9
     # Controller order: joint7 (index 0) went down from its home, joint4 (index 3) up, the rest much less.
     # (The first commands may go out before this probe is discovered, so the home pose is not checked here.)
     assert commands[-1, 0] < HOME["panda_joint7"] - 0.3 and commands[-1, 3] > HOME["panda_joint4"] + 0.3

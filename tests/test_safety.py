@@ -134,3 +134,25 @@ def test_gate_can_latch_the_watchdog():
     assert state == ESTOPPED and reason.startswith("watchdog: camera image")
     assert gate.evaluate(1.1, 1.1, 1.1)[0] == ESTOPPED  # fresh again: still latched
     assert gate.reset()[0] and gate.evaluate(1.2, 1.2, 1.2)[0] == RUNNING
+
+
+def test_filter_scales_every_limit_to_commands_less_than_a_period_apart():
+    """Commands at any mix of period fractions in [min_fraction, 1], back and forth and into both position
+    limits: velocity within the limit over the elapsed time, velocity changes within acceleration x elapsed."""
+    lim = limits(max_acceleration=2.0)
+    rng = np.random.default_rng(0)
+    f = SafetyFilter(lim, min_fraction=0.5)
+    f.start(np.array([0.0, 0.02]))
+    previous, previous_rate = np.array([0.0, 0.02]), np.zeros(2)
+    for k in range(600):
+        fraction = rng.uniform(0.5, 1.0)
+        command = f(np.array([5.0, 5.0]) if (k // 150) % 2 == 0 else np.array([-5.0, -5.0]), f.previous, fraction)
+        rate = (command - previous) / fraction
+        assert np.all(np.abs(rate) <= lim.max_step + 1e-12)
+        assert np.all(np.abs(rate - previous_rate) <= lim.max_step_change * fraction + 1e-12), k
+        assert -1.0 <= command[0] <= 1.0 and 0.0 <= command[1] <= 0.04
+        previous, previous_rate = command, rate
+    assert f.hits["braking"] > 0 and f.hits["acceleration"] > 0 and f.hits["velocity"] > 0
+    with pytest.raises(ValueError, match="fraction"):
+        f(np.zeros(2), f.previous, 0.4)
+
