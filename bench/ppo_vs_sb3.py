@@ -1,8 +1,7 @@
 """precontrol's PPO against stable-baselines3's PPO on one task from oracle state, side by side.
 
 Both train on the same vectorised sim env (same envs, same worker processes) with their own thread defaults
-(precontrol: 1 torch thread while collecting, 2 in the update, when the workers idle; SB3: torch's default,
-one per core) and are evaluated the same way: every --eval-interval env steps, --eval-episodes deterministic
+(precontrol: 1 torch thread; SB3: torch's default, one per core) and are evaluated the same way: every --eval-interval env steps, --eval-episodes deterministic
 episodes on a separate evaluation env (learner.evaluate). Each stops at the first evaluation reaching
 --target success, or at --max-steps. Wall time counts training only (rollouts + updates), not evaluations.
 The two run at the same time in two processes, so that on a shared, noisy machine both see the same load
@@ -164,7 +163,7 @@ def main() -> None:
     parser.add_argument("--sb3-batch-size", type=int, default=512)
     parser.add_argument("--sb3-learning-rate", type=float, default=3e-4)
     parser.add_argument("--max-steps", type=int, default=600_000)
-    parser.add_argument("--eval-interval", type=int, default=40_960, help="env steps between evaluations")
+    parser.add_argument("--eval-interval", type=int, default=20_480, help="env steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=50)
     parser.add_argument("--eval-envs", type=int, default=25)
     parser.add_argument("--target", type=float, default=0.95)

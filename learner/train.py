@@ -68,8 +68,11 @@ class TrainConfig:
     """Stop once a periodic evaluation reaches this success rate; 0: train the whole budget."""
     torch_threads: int = 1
     """torch threads of the trainer process while it collects rollouts (the sim workers take the other cores)."""
-    update_threads: int = 2
-    """torch threads of the PPO update: the sim workers idle meanwhile, so their cores are free."""
+    update_threads: int = 1
+    """torch threads of the PPO update. One: the update is many small matmuls, and with OMP_WAIT_POLICY=PASSIVE
+    (deploy/env.sh: idle OpenMP threads sleep, so that processes sharing the cores do not spin) every parallel
+    region pays a wake-up; measured on 2 cores, FrankaReach oracle, 64 envs: 0.27 s per update on one thread,
+    0.51 s on two (0.25 s on two with spinning threads, which steal the cores of other processes)."""
     resume: str = ""
     """Checkpoint stem to resume from (run_dir/checkpoints/iter_NNNNNN); its configs replace the flags."""
 
