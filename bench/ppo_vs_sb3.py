@@ -202,8 +202,10 @@ def main() -> None:
 def run_side_by_side(seed: int) -> dict:
     """Both libraries at the same time, so that on a shared machine both train under the same load."""
     results = Path(tempfile.mkdtemp(prefix="bench-ppo-vs-sb3-"))
+    # The children's progress lines go to stderr: stdout carries the one JSON line.
     children = {side: subprocess.Popen([sys.executable, __file__, *sys.argv[1:], "--seed", str(seed), "--seeds", "1",
-                                        "--only", side, "--result-file", str(results / f"{side}.json")])
+                                        "--only", side, "--result-file", str(results / f"{side}.json")],
+                                       stdout=sys.stderr)
                 for side in ("precontrol", "sb3")}
     for side, child in children.items():
         if child.wait() != 0:
