@@ -210,6 +210,15 @@ def _serve(executor: SingleThreadedExecutor):
         pass
 
 
+def pause_toggler(player):
+    """The SIGUSR1 handler: toggles pause. A signal handler runs in the main thread, which may be inside the
+    clock's lock (in now()): toggling right there would wait on that lock forever. A thread of its own takes
+    the lock once the main thread lets go."""
+    def handler(*_):
+        threading.Thread(target=lambda: player.set_paused(not player.clock.paused), daemon=True).start()
+    return handler
+
+
 def play(bag_path: str | Path, config: PlayConfig = PlayConfig()) -> int:
     """Run a Player in this process (rclpy initialised here); returns the number of messages published."""
     # No command-line arguments: rcl would read a --remap FROM:=TO of ours as a global remapping rule.
@@ -224,7 +233,7 @@ def play(bag_path: str | Path, config: PlayConfig = PlayConfig()) -> int:
     # Services (pause/resume) are served beside the playback loop, which keeps the main thread for timing.
     spinner = threading.Thread(target=_serve, args=(executor,))
     spinner.start()
-    signal.signal(signal.SIGUSR1, lambda *_: player.set_paused(not player.clock.paused))
+    signal.signal(signal.SIGUSR1, pause_toggler(player))
     try:
         published = player.play()
         if rclpy.ok():  # after SIGTERM the publishers are already unusable

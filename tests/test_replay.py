@@ -275,3 +275,24 @@ def test_record_of_a_replay_has_the_same_bytes_and_spacing(tmp_path, our_bag):
     spacing = np.diff([m.log_time for m in replayed.messages(["/joint_states"])]) / 1e9
     assert abs(np.median(spacing) - PERIOD_NS / 1e9) < 0.005
     assert "durability: transient_local" in replayed.topics["/status"].offered_qos_profiles
+
+
+def test_pause_toggle_from_a_signal_never_waits_on_the_clock_lock():
+    """SIGUSR1's handler runs in the main thread, which may hold the clock's lock (it did once in CI: the player
+    hung): the handler must not take that lock itself."""
+    from bag.play import BagClock, pause_toggler
+
+    class Player:  # what the handler uses of bag.play.Player
+        def __init__(self):
+            self.clock = BagClock(0, 1.0, paused=True)
+
+        def set_paused(self, paused):
+            self.clock.set_paused(paused)
+
+    player = Player()
+    with player.clock._lock:  # the main thread inside now(), as the signal arrives
+        pause_toggler(player)()
+    deadline = time.monotonic() + 5.0
+    while player.clock.paused and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not player.clock.paused
