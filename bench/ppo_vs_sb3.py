@@ -1,8 +1,8 @@
 """precontrol's PPO against stable-baselines3's PPO on one task from oracle state, side by side.
 
 Both train on the same vectorised sim env (same envs, same worker processes) with their own thread defaults
-(precontrol: 1 torch thread; SB3: torch's default, one per core) and are evaluated the same way: every --eval-interval env steps, --eval-episodes deterministic
-episodes on a separate evaluation env (learner.evaluate). Each stops at the first evaluation reaching
+(precontrol: 1 torch thread; SB3: torch's default, one per core) and are evaluated the same way: every
+--eval-interval env steps, --eval-episodes deterministic episodes on a separate evaluation env (learner.evaluate). Each stops at the first evaluation reaching
 --target success, or at --max-steps. Wall time counts training only (rollouts + updates), not evaluations.
 The two run at the same time in two processes, so that on a shared, noisy machine both see the same load
 (once the first is done the other runs on a quieter machine: a bias in favour of the slower one).

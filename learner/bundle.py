@@ -275,10 +275,11 @@ def center_square(image: np.ndarray) -> np.ndarray:
 class PolicyBundle:
     """A loaded bundle: the frozen encoder, the actor-critic and the semantics around them."""
 
-    def __init__(self, bundle_dir: Path, meta: dict, actor_critic: ActorCritic, encoder: FrozenEncoder):
+    def __init__(self, bundle_dir: Path, meta: dict, actor_critic: ActorCritic, encoder: FrozenEncoder,
+                 encoder_ms_per_frame: dict[str, float] | None = None):
         self.dir, self.meta = bundle_dir, meta
         self.actor_critic, self.encoder = actor_critic, encoder
-        self.encoder_ms_per_frame: dict[str, float] = {}
+        self.encoder_ms_per_frame = encoder_ms_per_frame or {}
         """What load_bundle(runtime="fastest") measured: {runtime: median ms per frame}."""
         obs, act = meta["observation"], meta["action"]
         self.observation = ObservationLayout(tuple(obs["joint_names"]), np.array(obs["lower"], np.float64),
@@ -361,9 +362,7 @@ def load_bundle(bundle_dir: str | Path, precision: str = "auto", device: str | N
         encoder = FrozenEncoder(make_vit(), precision=precision, device=device, runtime=runtime, threads=threads)
     if actor_critic.spec.embed_dim != encoder.embed_dim:
         raise BundleError(f"policy expects {actor_critic.spec.embed_dim}-d embeddings, encoder gives {encoder.embed_dim}")
-    bundle = PolicyBundle(bundle_dir, meta, actor_critic.eval(), encoder)
-    bundle.encoder_ms_per_frame = timings
-    return bundle
+    return PolicyBundle(bundle_dir, meta, actor_critic.eval(), encoder, timings)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -85,9 +85,8 @@ class FrozenEncoder:
         if runtime == "onnxruntime" and (self.device.type != "cpu" or precision == "bf16"):
             raise ValueError(f"runtime 'onnxruntime' runs on CPU in fp32; got device {self.device}, precision "
                              f"{precision!r} (use runtime 'torch' for those)")
-        self.dtype = {"auto": default_dtype(self.device), "fp32": torch.float32, "bf16": torch.bfloat16}[precision]
-        if runtime == "onnxruntime":
-            self.dtype = torch.float32
+        self.dtype = torch.float32 if runtime == "onnxruntime" else {
+            "auto": default_dtype(self.device), "fp32": torch.float32, "bf16": torch.bfloat16}[precision]
         # The final norm is kept in fp32 before any cast: the policy trains its own copy from it.
         self._final_norm = {k: v.detach().float().clone() for k, v in vit.norm.state_dict().items()}
         self.vit = vit.to(device=self.device, dtype=self.dtype).eval().requires_grad_(False)
