@@ -4,8 +4,9 @@ Both train on the same vectorised sim env (same envs, same worker processes) wit
 (precontrol: 1 torch thread; SB3: torch's default, one per core) and are evaluated the same way: every
 --eval-interval env steps, --eval-episodes deterministic episodes on a separate evaluation env (learner.evaluate). Each stops at the first evaluation reaching
 --target success, or at --max-steps. Wall time counts training only (rollouts + updates), not evaluations.
-The two run at the same time in two processes, so that on a shared, noisy machine both see the same load
-(once the first is done the other runs on a quieter machine: a bias in favour of the slower one).
+The two run at the same time in two processes, so that on a shared, noisy machine both see the same load.
+The first to reach the target starts over (a filler run, its figures discarded) and keeps training until the
+other is done: without it the slower side would finish on a machine with a core to itself.
 Prints one JSON line: per library the env steps and wall seconds to the target, and the wall-time ratio;
 with --seeds N, N such runs one after the other (seeds seed .. seed + N - 1) and the ratio of the medians.
 SB3 settings: its defaults (lr 3e-4, clip 0.2, value coefficient 0.5, grad norm 0.5) on MVP's network
@@ -17,6 +18,7 @@ import argparse
 import dataclasses
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -202,14 +204,29 @@ def main() -> None:
 def run_side_by_side(seed: int) -> dict:
     """Both libraries at the same time, so that on a shared machine both train under the same load."""
     results = Path(tempfile.mkdtemp(prefix="bench-ppo-vs-sb3-"))
+
+    def start(side: str, result_file: Path, output) -> subprocess.Popen:
+        # A session of its own, so that a filler and its sim worker processes stop together.
+        return subprocess.Popen([sys.executable, __file__, *sys.argv[1:], "--seed", str(seed), "--seeds", "1",
+                                 "--only", side, "--result-file", str(result_file)],
+                                stdout=output, stderr=output, start_new_session=True)
+
     # The children's progress lines go to stderr: stdout carries the one JSON line.
-    children = {side: subprocess.Popen([sys.executable, __file__, *sys.argv[1:], "--seed", str(seed), "--seeds", "1",
-                                        "--only", side, "--result-file", str(results / f"{side}.json")],
-                                       stdout=sys.stderr)
-                for side in ("precontrol", "sb3")}
-    for side, child in children.items():
-        if child.wait() != 0:
-            raise RuntimeError(f"the {side} side of the benchmark failed with exit code {child.returncode}")
+    children = {side: start(side, results / f"{side}.json", sys.stderr) for side in ("precontrol", "sb3")}
+    fillers: dict[str, subprocess.Popen] = {}
+    try:
+        while any(child.poll() is None for child in children.values()):
+            for side, child in children.items():
+                if child.poll() not in (None, 0):
+                    raise RuntimeError(f"the {side} side of the benchmark failed with exit code {child.returncode}")
+                if child.poll() == 0 and (side not in fillers or fillers[side].poll() is not None):
+                    fillers[side] = start(side, results / f"{side}-filler.json", subprocess.DEVNULL)
+            time.sleep(0.5)
+    finally:
+        for process in [*fillers.values(), *children.values()]:
+            if process.poll() is None:
+                os.killpg(process.pid, signal.SIGTERM)
+                process.wait()
     return {side: json.loads((results / f"{side}.json").read_text())[side] for side in children}
 
 
