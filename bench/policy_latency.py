@@ -2,7 +2,7 @@
 
     python bench/policy_latency.py [--seconds 15] [--rate 0] [--precision auto]
 
-For the CPU default encoder architecture and for ViT-S/16 at 224 px (random weights: timing only), runs the
+For the shipped CPU default encoder and for ViT-S/16 at 224 px (random weights: timing only), runs the
 stand-in robot (640x480 bgr8 camera at 30 Hz, joint states at 100 Hz) and the policy node with trace:=true, and
 reports p50 / p99 (ms) of:
 - end_to_end: the image's header stamp (set by the stand-in when it publishes) -> the receive time, here, of
@@ -104,7 +104,8 @@ def main() -> None:
         for name in args.encoders:
             workdir = Path(tmp) / name
             workdir.mkdir()
-            source = "random" if name == DEFAULT_CONFIG else random_encoder_file(name, workdir)
+            # The shipped weights: the int8 runtime is chosen only for weights it quantises well (not random ones).
+            source = "default" if name == DEFAULT_CONFIG else random_encoder_file(name, workdir)
             bundle = make_bundle(workdir, encoder_source=source)
             results[name] = measure(bundle, workdir, args.seconds, args.rate, args.precision, args.param)
     results["load_average_1min_after"] = round(os.getloadavg()[0], 1)

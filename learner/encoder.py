@@ -5,6 +5,7 @@ with a fixed-seed random init (MVP's control baseline); a path loads an MVP chec
 safetensors ViT state dict in the same timm layout.
 """
 import json
+import tempfile
 import time
 import warnings
 from collections.abc import Callable
@@ -23,7 +24,10 @@ PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 RANDOM_SEED = 0
 """Seed of the "random" encoder, so that every run's random baseline is the same network."""
 
-RUNTIMES = ("torch", "onnxruntime")
+RUNTIMES = ("torch", "onnxruntime", "onnxruntime-int8")
+INT8_TOLERANCE = 0.02
+"""Largest median relative error of int8 embeddings against fp32 at which fastest_single_frame_encoder picks
+the int8 runtime (on this machine int8 errs by 0.45%, bf16 by 0.5%)."""
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 # Keys that MVP/MAE/timm checkpoints may carry besides the encoder: decoders and classification heads.
@@ -73,6 +77,9 @@ class FrozenEncoder:
     runtime: "torch", or "onnxruntime": the ViT exported to ONNX (in memory, when built: seconds) and run by ONNX
     Runtime on CPU in fp32, `threads` threads. That is 2-3x faster than torch for one image at a time (the policy
     node: per-op overheads dominate), and slower for batches, where torch's bf16 matmuls win.
+    "onnxruntime-int8": the same with weights quantised to int8 and activations quantised per call (ONNX
+    Runtime's dynamic quantisation): a quarter of the weight bytes, about 2x fp32's speed for one frame here,
+    and embeddings within about 0.5% of fp32's, as close as bf16's.
     """
 
     def __init__(self, vit: VisionTransformer, precision: str = "auto", device: str | torch.device | None = None,
@@ -82,10 +89,11 @@ class FrozenEncoder:
         if runtime not in RUNTIMES:
             raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
         self.device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
-        if runtime == "onnxruntime" and (self.device.type != "cpu" or precision == "bf16"):
-            raise ValueError(f"runtime 'onnxruntime' runs on CPU in fp32; got device {self.device}, precision "
-                             f"{precision!r} (use runtime 'torch' for those)")
-        self.dtype = torch.float32 if runtime == "onnxruntime" else {
+        onnx = runtime.startswith("onnxruntime")
+        if onnx and (self.device.type != "cpu" or precision == "bf16"):
+            raise ValueError(f"runtime {runtime!r} runs on CPU from fp32 weights; got device {self.device}, "
+                             f"precision {precision!r} (use runtime 'torch' for those)")
+        self.dtype = torch.float32 if onnx else {
             "auto": default_dtype(self.device), "fp32": torch.float32, "bf16": torch.bfloat16}[precision]
         # The final norm is kept in fp32 before any cast: the policy trains its own copy from it.
         self._final_norm = {k: v.detach().float().clone() for k, v in vit.norm.state_dict().items()}
@@ -93,7 +101,7 @@ class FrozenEncoder:
         self.config: ViTConfig = vit.config
         self.max_batch = max_batch
         self.runtime = runtime
-        self._session = onnx_session(self.vit, threads) if runtime == "onnxruntime" else None
+        self._session = onnx_session(self.vit, threads, int8=runtime == "onnxruntime-int8") if onnx else None
 
     @property
     def embed_dim(self) -> int:
@@ -123,19 +131,34 @@ class FrozenEncoder:
 def fastest_single_frame_encoder(make_vit: Callable[[], VisionTransformer], precision: str = "auto",
                                  device: str | torch.device | None = None, threads: int = 1,
                                  trials: int = 30) -> tuple[FrozenEncoder, dict[str, float]]:
-    """The faster runtime for one frame at a time, by measurement here: torch (at `precision`) and, on CPU,
-    onnxruntime (fp32), each built from a fresh make_vit(). -> (that encoder, {runtime: median ms per frame}).
-    On this project's 2-core machine onnxruntime wins for the CPU default and torch's bf16 for ViT-S/16@224."""
+    """The fastest runtime for one frame at a time, by measurement here: torch (at `precision`) and, on CPU,
+    onnxruntime in fp32 and in int8 (this one only while its embeddings stay within INT8_TOLERANCE of fp32's),
+    each built from a fresh make_vit(). -> (that encoder, {runtime: median ms per frame}).
+    On this project's 2-core machine onnxruntime-int8 wins for the CPU default and torch's bf16 for ViT-S/16@224."""
     candidates = [FrozenEncoder(make_vit(), precision, device, runtime="torch")]
     if candidates[0].device.type == "cpu":
-        try:
-            candidates.append(FrozenEncoder(make_vit(), "fp32", "cpu", runtime="onnxruntime", threads=threads))
-        except Exception as error:  # an op the exporter does not know: torch it is
-            warnings.warn(f"no onnxruntime encoder ({type(error).__name__}: {str(error)[:300]}); using torch",
-                          stacklevel=2)
-    frame = np.zeros((1, candidates[0].image_size, candidates[0].image_size, 3), np.uint8)
+        for runtime in ("onnxruntime", "onnxruntime-int8"):
+            try:
+                candidates.append(FrozenEncoder(make_vit(), "fp32", "cpu", runtime=runtime, threads=threads))
+            except Exception as error:  # an op the exporter or the quantiser does not know: the others remain
+                warnings.warn(f"no {runtime} encoder ({type(error).__name__}: {str(error)[:300]})", stacklevel=2)
+    size = candidates[0].image_size
+    int8 = next((c for c in candidates if c.runtime == "onnxruntime-int8"), None)
+    if int8 is not None:
+        # Smooth shapes and noise, as camera frames have both: quantisation error grows with odd activations.
+        ramp = np.linspace(0, 255, size, dtype=np.float32)
+        checks = np.stack([np.broadcast_to(ramp[:, None, None], (size, size, 3)),
+                           *np.random.default_rng(0).uniform(0, 255, (3, size, size, 3))]).astype(np.uint8)
+        reference = FrozenEncoder(make_vit(), "fp32", "cpu").encode(checks)
+        error = float(np.median(np.linalg.norm(int8.encode(checks) - reference, axis=1)
+                                / np.maximum(np.linalg.norm(reference, axis=1), 1e-12)))
+        if error > INT8_TOLERANCE:
+            warnings.warn(f"not using onnxruntime-int8: its embeddings differ from fp32 by {100 * error:.1f}% "
+                          f"(more than {100 * INT8_TOLERANCE:.0f}%)", stacklevel=2)
+            candidates.remove(int8)
+    frame = np.zeros((1, size, size, 3), np.uint8)
     times: dict[str, list[float]] = {c.runtime: [] for c in candidates}
-    for _ in range(trials):  # interleaved, so that a busy neighbour slows both alike
+    for _ in range(trials):  # interleaved, so that a busy neighbour slows all alike
         for c in candidates:
             started = time.perf_counter()
             c.encode(frame)
@@ -144,9 +167,10 @@ def fastest_single_frame_encoder(make_vit: Callable[[], VisionTransformer], prec
     return min(candidates, key=lambda c: medians[c.runtime]), medians
 
 
-def onnx_session(vit: VisionTransformer, threads: int):
-    """An ONNX Runtime session of `vit` (fp32, CPU), exported in memory: images (N, 3, S, S) -> (N, D)."""
-    import onnxruntime  # imported here: only this runtime needs it, and it loads in about a second
+def onnx_session(vit: VisionTransformer, threads: int, int8: bool = False):
+    """An ONNX Runtime session of `vit` (CPU; fp32, or with int8=True dynamically quantised weights), exported in
+    memory: images (N, 3, S, S) -> (N, D)."""
+    import onnxruntime  # imported here: only these runtimes need it, and it loads in about a second
 
     size = vit.config.image_size
     with warnings.catch_warnings():  # the exporter's notes on its own internals, not about this model
@@ -154,12 +178,31 @@ def onnx_session(vit: VisionTransformer, threads: int):
         program = torch.onnx.export(vit, (torch.zeros(2, 3, size, size),), dynamo=True, verbose=False,
                                     input_names=["images"], output_names=["embeddings"],
                                     dynamic_shapes={"x": {0: torch.export.Dim("batch")}})
+    model = quantized_int8(program.model_proto) if int8 else program.model_proto.SerializeToString()
     options = onnxruntime.SessionOptions()
     options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
     # Idle pool threads must sleep, not spin: this machine's cores are shared with the rest of the node.
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return onnxruntime.InferenceSession(program.model_proto.SerializeToString(), options,
-                                        providers=["CPUExecutionProvider"])
+    return onnxruntime.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+
+
+def quantized_int8(model) -> bytes:
+    """An ONNX model (ModelProto) with int8 weights for its matrix products (ONNX Runtime's dynamic quantisation:
+    activations are quantised per call), serialised."""
+    import logging
+
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    with tempfile.TemporaryDirectory() as folder:  # the quantiser writes only to files
+        path = Path(folder) / "int8.onnx"
+        quantizer_log = logging.getLogger()
+        level = quantizer_log.level
+        quantizer_log.setLevel(logging.ERROR)  # its advice to pre-process models for static quantisation
+        try:
+            quantize_dynamic(model, path, weight_type=QuantType.QInt8)
+        finally:
+            quantizer_log.setLevel(level)
+        return path.read_bytes()
 
 
 def config_from_dict(d: dict) -> ViTConfig:

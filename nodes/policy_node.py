@@ -122,9 +122,10 @@ class PolicyNodeConfig:
     torch_threads: int = 1
     """CPU threads for inference (torch, and the encoder's ONNX Runtime)."""
     encoder_runtime: str = "fastest"
-    """"fastest": whichever of the two below encodes a frame faster here, measured at start-up (seconds);
-    "onnxruntime" (CPU, fp32; on this project's 2-core machine 1.5x faster than torch for the CPU default) or
-    "torch" (at `precision`; bf16 wins for ViT-S/16@224 on CPU, and the one for a GPU)."""
+    """"fastest": whichever of the three below encodes a frame fastest here, measured at start-up (seconds);
+    "onnxruntime-int8" (CPU, int8 weights, embeddings within 2% of fp32's or not chosen; on this project's 2-core
+    machine the fastest for the CPU default), "onnxruntime" (CPU, fp32) or "torch" (at `precision`; bf16 wins
+    for ViT-S/16@224 on CPU, and the one for a GPU)."""
     trace: bool = False
     """Publish ~/trace, a JSON per command: its number, the fraction of a period since the previous one and, for
     the first command from each image, that image's stamp and age (bench/policy_latency.py, the tests);

@@ -7,7 +7,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from learner.encoder import FrozenEncoder, load_encoder, preprocess
+from learner.encoder import FrozenEncoder, fastest_single_frame_encoder, load_encoder, load_vit, preprocess
 from learner.image_data import SimFrames
 from learner.vit import VIT_CONFIGS, ViTConfig, VisionTransformer
 
@@ -138,6 +138,20 @@ def test_onnxruntime_runtime_matches_torch_fp32(frames):
         FrozenEncoder(vit, precision="bf16", device="cpu", runtime="onnxruntime")
     with pytest.raises(ValueError, match="runtime"):
         FrozenEncoder(vit, runtime="tensorrt")
+
+
+def test_onnxruntime_int8_runtime_stays_close_to_fp32(frames):
+    """int8 weights (the policy node's fastest CPU runtime): embeddings of simulator frames within 2% of fp32's,
+    as close as bf16's; fastest_single_frame_encoder measures it beside the other two."""
+    vit = load_encoder("default", precision="fp32", device="cpu").vit
+    reference = FrozenEncoder(vit, precision="fp32", device="cpu").encode(frames)
+    int8 = FrozenEncoder(vit, device="cpu", runtime="onnxruntime-int8").encode(frames)
+    error = np.linalg.norm(int8 - reference, axis=1) / np.linalg.norm(reference, axis=1)
+    assert np.median(error) < 0.02 and error.max() < 0.05, error
+    assert not np.array_equal(int8, reference)  # it is the quantised network, not the fp32 one
+    encoder, timings = fastest_single_frame_encoder(lambda: load_vit("default"), trials=3)
+    assert set(timings) == {"torch", "onnxruntime", "onnxruntime-int8"}
+    assert encoder.runtime == min(timings, key=timings.get)
 
 
 def test_shipped_default_and_its_manifest(frames):
