@@ -26,6 +26,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(REPO), str(REPO / "tests")]
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+# Shared-memory segments that hold a 640x480 frame: without them DDS drops 40% of the camera's (deploy/fastdds.xml).
+os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "deploy" / "fastdds.xml"))
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 101)))
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
@@ -69,8 +71,10 @@ def measure(bundle: Path, workdir: Path, seconds: float, rate: float, precision:
             raise RuntimeError(f"policy node did not start:\n{(workdir / 'policy.log').read_text()}")
         probe.spin_for(2.0)  # warm-up
         first, commands_before = len(traces), len(received_ns)
+        images_before = probe.status["counts"]["images"]
         probe.spin_for(seconds)
         commands_per_s = (len(received_ns) - commands_before) / seconds
+        images_per_s = (probe.status["counts"]["images"] - images_before) / seconds
         window = [t for t in (json.loads(m.data) for _, m in traces[first:]) if "image_stamp_ns" in t]
         status = probe.status
     finally:
@@ -82,7 +86,8 @@ def measure(bundle: Path, workdir: Path, seconds: float, rate: float, precision:
             **{f"node_{k}": stats([t[k] for t in window]) for k in ("image_to_command_ms", "wait_ms", "encode_ms",
                                                                      "embedded_to_command_ms")},
             "embed_ms": status["inference_ms"]["embed"], "embed_cpu_ms": status["inference_ms"]["embed_cpu"],
-            "policy_ms": status["inference_ms"]["policy"], "images_used_per_s": round(len(window) / seconds, 1),
+            "policy_ms": status["inference_ms"]["policy"], "images_received_per_s": round(images_per_s, 1),
+            "images_used_per_s": round(len(window) / seconds, 1),
             "encoder_runtime": status["encoder_runtime"],
             "rate_hz": status["rate_hz"], "commands_per_s": round(commands_per_s, 1),
             "frames_skipped": status["frames_skipped"]}

@@ -29,6 +29,8 @@ from deploy.config import (REPO, RestartPolicy, RunConfig, load_run_config, role
 from msgs_py.weights_key import KEY_FILE_ENV, new_weights_key, write_key_file
 
 POLL_S = 0.05
+FASTDDS_PROFILE = REPO / "deploy" / "fastdds.xml"
+"""Fast DDS profile every process gets unless FASTRTPS_DEFAULT_PROFILES_FILE names another (large samples)."""
 
 
 @dataclass
@@ -75,6 +77,7 @@ def run_environment(config: RunConfig, run_dir: Path, domain_id: int) -> dict[st
         "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")])),
         "PYTHONUNBUFFERED": "1",
         "OMP_WAIT_POLICY": env.get("OMP_WAIT_POLICY", "PASSIVE"),
+        "FASTRTPS_DEFAULT_PROFILES_FILE": env.get("FASTRTPS_DEFAULT_PROFILES_FILE", str(FASTDDS_PROFILE)),
         "PRECONTROL_RUN_DIR": str(run_dir),
         KEY_FILE_ENV: config.weights_key_file or str(run_dir / "weights.key"),
     })

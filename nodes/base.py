@@ -6,6 +6,8 @@
   counted in `self.malformed_messages[topic]`, and dropped, and the node keeps running.
 - `run_node(factory)`: the process main(): init, spin until SIGINT/SIGTERM, clean shutdown, exit code.
 """
+import ctypes
+import ctypes.util
 import dataclasses
 import sys
 import typing
@@ -84,6 +86,27 @@ class PrecontrolNode(Node):
                                         qos)
 
 
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
+KEPT_FREE_BYTES = 256 * 2**20
+"""Freed heap memory a node keeps for reuse instead of giving it back to the system."""
+LARGEST_HEAP_BLOCK = 64 * 2**20
+"""Blocks up to this size come from the heap, not from a fresh mmap each."""
+
+
+def keep_freed_memory() -> None:
+    """Let freed memory be reused by the next message instead of returned to the system. By default glibc maps
+    each block over 128 KB (a 640x480 image message is 0.9 MB) afresh and unmaps it when freed: the next image's
+    page faults cost 1.7 ms (415 faults) on this machine when messages are 33 ms apart, against 0.2 ms back to
+    back. A no-op where the C library is not glibc."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"))
+        mallopt = libc.mallopt
+    except (OSError, AttributeError, TypeError):
+        return
+    mallopt(M_TRIM_THRESHOLD, KEPT_FREE_BYTES)
+    mallopt(M_MMAP_THRESHOLD, LARGEST_HEAP_BLOCK)
+
+
 def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
              executor_type: Callable[[], Executor] = EventsExecutor) -> int:
     """Init rclpy, build the node, spin until SIGINT/SIGTERM or rclpy shutdown (a node that is done calls
@@ -93,6 +116,7 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
     two-argument (message info) callbacks: such nodes pass executor_type=SingleThreadedExecutor. Its spin()
     ignores signals, so the loop spins once at a time and checks rclpy.ok(), which the signal handlers clear.
     """
+    keep_freed_memory()
     rclpy.init(args=sys.argv if args is None else args)
     node = None
     try:

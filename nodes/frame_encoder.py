@@ -47,6 +47,8 @@ class EncoderWorker:
         self.pending: Frame | None = None
         self.encoding_since: float | None = None  # time.monotonic() when the frame in hand was taken
         self.recent_seconds: deque[float] = deque(maxlen=31)
+        self.arrival_intervals: deque[float] = deque(maxlen=31)  # the camera's rhythm, as frames reach us
+        self.last_arrival: float | None = None
         self.sequence = 0
         self.skipped = 0
         self.condition = threading.Condition()
@@ -60,17 +62,26 @@ class EncoderWorker:
                 self.skipped += 1
             self.sequence += 1
             self.pending = Frame(pixels, bgr, stamp, received, self.sequence)
+            if self.last_arrival is not None:
+                self.arrival_intervals.append(received - self.last_arrival)
+            self.last_arrival = received
             self.condition.notify()
 
     def ready_within(self, seconds: float) -> bool:
-        """Whether an embedding newer than the last one is expected within `seconds`: a frame is waiting or being
-        encoded, and (by the recent encoding times) will be done by then."""
-        since, pending = self.encoding_since, self.pending
-        if since is None and pending is None:
-            return False
+        """Whether an embedding newer than the last one is expected within `seconds`, by the recent encoding
+        times: a frame is waiting or being encoded and will be done by then, or none is, and the camera's rhythm
+        says that the next one arrives and is encoded by then (not once that frame is a quarter interval late:
+        the camera may have stopped)."""
+        since, pending, now = self.encoding_since, self.pending, time.monotonic()
         typical = statistics.median(self.recent_seconds) if self.recent_seconds else 0.0
-        start = since if since is not None else time.monotonic()
-        return start + typical - time.monotonic() <= seconds
+        if since is not None or pending is not None:
+            start = since if since is not None else now
+            return start + typical - now <= seconds
+        if self.last_arrival is None or not self.arrival_intervals:
+            return False
+        interval = statistics.median(self.arrival_intervals)
+        expected = self.last_arrival + interval
+        return now <= expected + 0.25 * interval and expected + typical - now <= seconds
 
     def _run(self) -> None:
         while True:

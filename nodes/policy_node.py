@@ -313,8 +313,9 @@ class PolicyNode(PrecontrolNode):
 
         A frame goes at once when min_period_fraction of a period has passed since the last command and
         FRAME_COMMAND_SPACING since the last frame's, and restarts the timer, which so falls in step with the
-        camera. The timer waits for a frame that is about to be ready
-        (by the recent encoding times), once: its own tick would act on the previous frame. With
+        camera. The timer waits, once, for a frame that is about to be ready (by the recent encoding times and
+        the camera's rhythm): its own tick would act on the previous frame, and push that frame's command past
+        the rate limiter's spacing. With
         min_period_fraction 1, only the timer commands, a period at a time."""
         with self.command_lock:
             minimum = self.config.min_period_fraction

@@ -77,7 +77,12 @@ def test_commands_rate_order_limits_hold_and_estop(graph):
     start = probe.commands[0][0]
 
     # --- running: rate, order, limits (let the arm run into joint 7's lower limit)
+    images_before = probe.status["counts"]["images"]
     probe.spin_for(3.0)
+    # The 640x480 bgr8 frames (0.9 MB) fit deploy/fastdds.xml's shared-memory segments; over UDP loopback, as
+    # with Fast DDS's 0.5 MB default, best-effort delivery loses about 40% of them.
+    images = probe.status["counts"]["images"] - images_before
+    assert images >= 0.8 * 30 * 3.0, f"{images} frames in 3 s from the stand-in's 30 Hz camera"
     window = [(t, c) for t, c in probe.commands if t >= start + 0.5]
     duration = window[-1][0] - window[0][0]
     rate = (len(window) - 1) / duration

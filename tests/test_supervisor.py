@@ -107,7 +107,7 @@ def test_restarts_a_killed_node_and_stops_all_on_ctrl_c(tmp_path):
 
 def test_environment_of_a_process_and_finishing(tmp_path):
     names = ["ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "ROS_LOG_DIR", "AMENT_PREFIX_PATH",
-             "PRECONTROL_RUN_DIR", "PRECONTROL_WEIGHTS_KEY_FILE", "ROS_STATIC_PEERS"]
+             "PRECONTROL_RUN_DIR", "PRECONTROL_WEIGHTS_KEY_FILE", "ROS_STATIC_PEERS", "FASTRTPS_DEFAULT_PROFILES_FILE"]
     dump = ["{python}", "-c", f"import json, os; print('ENV', json.dumps({{k: os.environ.get(k) for k in {names}}}))"]
     config = write_config(tmp_path, domain_id=42, processes={"dump": dump})
     run_dir = tmp_path / "run"
@@ -118,7 +118,7 @@ def test_environment_of_a_process_and_finishing(tmp_path):
     assert env == {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": "42",
                    "ROS_LOG_DIR": str(run_dir / "ros_log"), "AMENT_PREFIX_PATH": sys.prefix,
                    "PRECONTROL_RUN_DIR": str(run_dir), "PRECONTROL_WEIGHTS_KEY_FILE": str(run_dir / "weights.key"),
-                   "ROS_STATIC_PEERS": None}
+                   "ROS_STATIC_PEERS": None, "FASTRTPS_DEFAULT_PROFILES_FILE": os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"]}
 
 
 def test_gives_up_after_the_restart_limit(tmp_path):
