@@ -45,6 +45,7 @@ META = "bundle.json"
 POLICY_WEIGHTS = "policy.safetensors"
 ENCODER_WEIGHTS = "encoder.safetensors"
 BUNDLE_FILES = (META, POLICY_WEIGHTS, ENCODER_WEIGHTS)
+SELU_ALPHA, SELU_SCALE = 1.6732632423543772848170429916717, 1.0507009873554804934193349852946  # torch's nn.SELU
 VELOCITY_SCALE = 0.1
 """PixMC's proprio: joint velocities enter the observation multiplied by 0.1."""
 
@@ -264,6 +265,39 @@ class ActionSemantics:
         return self.speed_scale * period * self.action_scale * np.clip(action, -1.0, 1.0)
 
 
+class NumpyActor:
+    """The policy mean of a "pixels" ActorCritic in numpy, float64: the robot-side forward for one observation,
+    where torch's per-op dispatch costs more than the arithmetic of so small a network (one observation 33 ms
+    after the last, as in the policy node: torch 1.4 ms, numpy 0.8 ms here). tests/test_bundle*.py hold the
+    two equal."""
+
+    def __init__(self, actor_critic: ActorCritic):
+        if actor_critic.spec.obs_kind != "pixels":
+            raise ValueError("NumpyActor mirrors the pixels actor (embedding + proprio) only")
+        modules = list(actor_critic.actor)
+        expected = [torch.nn.Linear, torch.nn.SELU] * (len(modules) // 2) + [torch.nn.Linear]
+        if [type(m) for m in modules] != expected:
+            raise ValueError(f"NumpyActor expects Linear/SELU layers, got {[type(m).__name__ for m in modules]}")
+        state = {k: v.detach().double().numpy() for k, v in actor_critic.state_dict().items()}
+        self.norm_eps = actor_critic.embedding_norm.eps
+        self.norm_weight, self.norm_bias = state["embedding_norm.weight"], state["embedding_norm.bias"]
+        self.embedding_projection = (state["embedding_projection.weight"], state["embedding_projection.bias"])
+        self.proprio_projection = (state["proprio_projection.weight"], state["proprio_projection.bias"])
+        self.layers = [(m.weight.detach().double().numpy(), m.bias.detach().double().numpy()) for m in modules[::2]]
+
+    def __call__(self, embedding: np.ndarray, proprio: np.ndarray) -> np.ndarray:
+        """embedding (D,), proprio (P,) -> (A,) action mean."""
+        x = (embedding - embedding.mean()) / np.sqrt(embedding.var() + self.norm_eps)
+        x = x * self.norm_weight + self.norm_bias
+        (we, be), (wp, bp) = self.embedding_projection, self.proprio_projection
+        h = np.concatenate([we @ x + be, wp @ proprio + bp])
+        for k, (w, b) in enumerate(self.layers):
+            h = w @ h + b
+            if k < len(self.layers) - 1:
+                h = SELU_SCALE * np.where(h > 0, h, SELU_ALPHA * np.expm1(np.minimum(h, 0.0)))
+        return h
+
+
 def center_square(image: np.ndarray) -> np.ndarray:
     """(H, W, C) -> the centred (S, S, C) view, S = min(H, W): the bundle's "center_square" crop."""
     h, w = image.shape[:2]
@@ -279,6 +313,7 @@ class PolicyBundle:
                  encoder_ms_per_frame: dict[str, float] | None = None):
         self.dir, self.meta = bundle_dir, meta
         self.actor_critic, self.encoder = actor_critic, encoder
+        self._actor = NumpyActor(actor_critic)
         self.encoder_ms_per_frame = encoder_ms_per_frame or {}
         """What load_bundle(runtime="fastest") measured: {runtime: median ms per frame}."""
         obs, act = meta["observation"], meta["action"]
@@ -314,10 +349,7 @@ class PolicyBundle:
 
     def act(self, embedding: np.ndarray, position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
         """Deterministic action (the policy mean), (A,) float64, from an embedding (D,) and joints (J,)."""
-        with torch.inference_mode():
-            obs = {"embedding": torch.from_numpy(np.asarray(embedding, np.float32))[None],
-                   "proprio": torch.from_numpy(self.observation.proprio(position, velocity))[None]}
-            return self.actor_critic.act_deterministic(obs)[0].double().numpy()
+        return self._actor(np.asarray(embedding, np.float64), self.observation.proprio(position, velocity))
 
     def summary(self) -> str:
         spec, vit = self.actor_critic.spec, self.encoder.config
