@@ -80,10 +80,12 @@ class FrozenEncoder:
     "onnxruntime-int8": the same with weights quantised to int8 and activations quantised per call (ONNX
     Runtime's dynamic quantisation): a quarter of the weight bytes, about 2x fp32's speed for one frame here,
     and embeddings within about 0.5% of fp32's, as close as bf16's.
+    onnx_model: for the onnxruntime runtimes, `vit` already exported by export_onnx (the export takes seconds:
+    fastest_single_frame_encoder makes one for both); None exports it here.
     """
 
     def __init__(self, vit: VisionTransformer, precision: str = "auto", device: str | torch.device | None = None,
-                 max_batch: int = 64, runtime: str = "torch", threads: int = 1):
+                 max_batch: int = 64, runtime: str = "torch", threads: int = 1, onnx_model=None):
         if precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
         if runtime not in RUNTIMES:
@@ -101,7 +103,10 @@ class FrozenEncoder:
         self.config: ViTConfig = vit.config
         self.max_batch = max_batch
         self.runtime = runtime
-        self._session = onnx_session(self.vit, threads, int8=runtime == "onnxruntime-int8") if onnx else None
+        self._session = None
+        if onnx:
+            model = onnx_model if onnx_model is not None else export_onnx(self.vit)
+            self._session = onnx_session(model, threads, int8=runtime == "onnxruntime-int8")
 
     @property
     def embed_dim(self) -> int:
@@ -133,14 +138,21 @@ def fastest_single_frame_encoder(make_vit: Callable[[], VisionTransformer], prec
                                  trials: int = 30) -> tuple[FrozenEncoder, dict[str, float]]:
     """The fastest runtime for one frame at a time, by measurement here: torch (at `precision`) and, on CPU,
     onnxruntime in fp32 and in int8 (this one only while its embeddings stay within INT8_TOLERANCE of fp32's),
-    each built from a fresh make_vit(). -> (that encoder, {runtime: median ms per frame}).
+    each built from a fresh make_vit() (the two onnxruntime ones from one export). -> (that encoder,
+    {runtime: median ms per frame}).
     On this project's 2-core machine onnxruntime-int8 wins for the CPU default and torch's bf16 for ViT-S/16@224."""
     candidates = [FrozenEncoder(make_vit(), precision, device, runtime="torch")]
     if candidates[0].device.type == "cpu":
-        for runtime in ("onnxruntime", "onnxruntime-int8"):
+        try:
+            model = export_onnx(make_vit().eval())
+        except Exception as error:  # an op the exporter does not know: torch it is
+            warnings.warn(f"no onnxruntime encoder ({type(error).__name__}: {str(error)[:300]})", stacklevel=2)
+            model = None
+        for runtime in ("onnxruntime", "onnxruntime-int8") if model is not None else ():
             try:
-                candidates.append(FrozenEncoder(make_vit(), "fp32", "cpu", runtime=runtime, threads=threads))
-            except Exception as error:  # an op the exporter or the quantiser does not know: the others remain
+                candidates.append(FrozenEncoder(make_vit(), "fp32", "cpu", runtime=runtime, threads=threads,
+                                                onnx_model=model))
+            except Exception as error:  # an op the quantiser does not know: the others remain
                 warnings.warn(f"no {runtime} encoder ({type(error).__name__}: {str(error)[:300]})", stacklevel=2)
     size = candidates[0].image_size
     int8 = next((c for c in candidates if c.runtime == "onnxruntime-int8"), None)
@@ -167,23 +179,27 @@ def fastest_single_frame_encoder(make_vit: Callable[[], VisionTransformer], prec
     return min(candidates, key=lambda c: medians[c.runtime]), medians
 
 
-def onnx_session(vit: VisionTransformer, threads: int, int8: bool = False):
-    """An ONNX Runtime session of `vit` (CPU; fp32, or with int8=True dynamically quantised weights), exported in
-    memory: images (N, 3, S, S) -> (N, D)."""
-    import onnxruntime  # imported here: only these runtimes need it, and it loads in about a second
-
+def export_onnx(vit: VisionTransformer):
+    """`vit` (fp32, CPU, eval) exported to ONNX in memory (a ModelProto): images (N, 3, S, S) -> (N, D)."""
     size = vit.config.image_size
     with warnings.catch_warnings():  # the exporter's notes on its own internals, not about this model
         warnings.simplefilter("ignore")
         program = torch.onnx.export(vit, (torch.zeros(2, 3, size, size),), dynamo=True, verbose=False,
                                     input_names=["images"], output_names=["embeddings"],
                                     dynamic_shapes={"x": {0: torch.export.Dim("batch")}})
-    model = quantized_int8(program.model_proto) if int8 else program.model_proto.SerializeToString()
+    return program.model_proto
+
+
+def onnx_session(model, threads: int, int8: bool = False):
+    """An ONNX Runtime session (CPU) of an export_onnx model; with int8=True, of its dynamically quantised copy."""
+    import onnxruntime  # imported here: only these runtimes need it, and it loads in about a second
+
     options = onnxruntime.SessionOptions()
     options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
     # Idle pool threads must sleep, not spin: this machine's cores are shared with the rest of the node.
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return onnxruntime.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+    serialized = quantized_int8(model) if int8 else model.SerializeToString()
+    return onnxruntime.InferenceSession(serialized, options, providers=["CPUExecutionProvider"])
 
 
 def quantized_int8(model) -> bytes:
