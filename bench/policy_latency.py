@@ -25,9 +25,11 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(REPO), str(REPO / "tests")]
+from deploy.config import FASTDDS_PROFILE  # noqa: E402
+
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 # Shared-memory segments that hold a 640x480 frame: without them DDS drops 40% of the camera's (deploy/fastdds.xml).
-os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "deploy" / "fastdds.xml"))
+os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(FASTDDS_PROFILE))
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 101)))
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 

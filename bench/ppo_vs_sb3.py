@@ -2,7 +2,8 @@
 
 Both train on the same vectorised sim env (same envs, same worker processes) with their own thread defaults
 (precontrol: 1 torch thread; SB3: torch's default, one per core) and are evaluated the same way: every
---eval-interval env steps, --eval-episodes deterministic episodes on a separate evaluation env (learner.evaluate). Each stops at the first evaluation reaching
+--eval-interval env steps, --eval-episodes deterministic episodes on a separate evaluation env
+(learner.evaluate). Each stops at the first evaluation reaching
 --target success, or at --max-steps. Wall time counts training only (rollouts + updates), not evaluations.
 The two run at the same time in two processes, so that on a shared, noisy machine both see the same load.
 The first to reach the target starts over (a filler run, its figures discarded) and keeps training until the
@@ -217,9 +218,10 @@ def run_side_by_side(seed: int) -> dict:
     try:
         while any(child.poll() is None for child in children.values()):
             for side, child in children.items():
-                if child.poll() not in (None, 0):
-                    raise RuntimeError(f"the {side} side of the benchmark failed with exit code {child.returncode}")
-                if child.poll() == 0 and (side not in fillers or fillers[side].poll() is not None):
+                code = child.poll()
+                if code not in (None, 0):
+                    raise RuntimeError(f"the {side} side of the benchmark failed with exit code {code}")
+                if code == 0 and (side not in fillers or fillers[side].poll() is not None):
                     fillers[side] = start(side, results / f"{side}-filler.json", subprocess.DEVNULL)
             time.sleep(0.5)
     finally:

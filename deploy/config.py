@@ -19,6 +19,9 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
+FASTDDS_PROFILE = REPO / "deploy" / "fastdds.xml"
+"""The Fast DDS profile (FASTRTPS_DEFAULT_PROFILES_FILE) precontrol's processes get unless one is named: shared
+memory for large samples (see the file)."""
 
 
 @dataclass

@@ -24,13 +24,11 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
-from deploy.config import (REPO, RestartPolicy, RunConfig, load_run_config, role_of, run_config_from_dict,
-                           run_processes)
+from deploy.config import (FASTDDS_PROFILE, REPO, RestartPolicy, RunConfig, load_run_config, role_of,
+                           run_config_from_dict, run_processes)
 from msgs_py.weights_key import KEY_FILE_ENV, new_weights_key, write_key_file
 
 POLL_S = 0.05
-FASTDDS_PROFILE = REPO / "deploy" / "fastdds.xml"
-"""Fast DDS profile every process gets unless FASTRTPS_DEFAULT_PROFILES_FILE names another (large samples)."""
 
 
 @dataclass

@@ -278,12 +278,14 @@ class NumpyActor:
         expected = [torch.nn.Linear, torch.nn.SELU] * (len(modules) // 2) + [torch.nn.Linear]
         if [type(m) for m in modules] != expected:
             raise ValueError(f"NumpyActor expects Linear/SELU layers, got {[type(m).__name__ for m in modules]}")
-        state = {k: v.detach().double().numpy() for k, v in actor_critic.state_dict().items()}
+        def arrays(module):  # (weight, bias) as float64 arrays
+            return module.weight.detach().double().numpy(), module.bias.detach().double().numpy()
+
         self.norm_eps = actor_critic.embedding_norm.eps
-        self.norm_weight, self.norm_bias = state["embedding_norm.weight"], state["embedding_norm.bias"]
-        self.embedding_projection = (state["embedding_projection.weight"], state["embedding_projection.bias"])
-        self.proprio_projection = (state["proprio_projection.weight"], state["proprio_projection.bias"])
-        self.layers = [(m.weight.detach().double().numpy(), m.bias.detach().double().numpy()) for m in modules[::2]]
+        self.norm_weight, self.norm_bias = arrays(actor_critic.embedding_norm)
+        self.embedding_projection = arrays(actor_critic.embedding_projection)
+        self.proprio_projection = arrays(actor_critic.proprio_projection)
+        self.layers = [arrays(m) for m in modules[::2]]
 
     def __call__(self, embedding: np.ndarray, proprio: np.ndarray) -> np.ndarray:
         """embedding (D,), proprio (P,) -> (A,) action mean."""

@@ -2,8 +2,9 @@
 import os
 import random
 
+from deploy.config import FASTDDS_PROFILE
+
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 101)))
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE",
-                      os.path.join(os.path.dirname(__file__), os.pardir, "deploy", "fastdds.xml"))
+os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(FASTDDS_PROFILE))
