@@ -29,12 +29,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 
 from learner.actor_critic import ActorCritic, ActorCriticSpec
 from learner.checkpoint import checkpoint_paths, load_policy
-from learner.encoder import (IMAGENET_MEAN, IMAGENET_STD, FrozenEncoder, config_from_dict,
+from learner.encoder import (IMAGENET_MEAN, IMAGENET_STD, FrozenEncoder, center_crop_resize, config_from_dict,
                              fastest_single_frame_encoder, load_vit)
 
 FORMAT = "precontrol-policy-bundle"
@@ -300,14 +299,6 @@ class NumpyActor:
         return h
 
 
-def center_square(image: np.ndarray) -> np.ndarray:
-    """(H, W, C) -> the centred (S, S, C) view, S = min(H, W): the bundle's "center_square" crop."""
-    h, w = image.shape[:2]
-    side = min(h, w)
-    top, left = (h - side) // 2, (w - side) // 2
-    return image[top:top + side, left:left + side]
-
-
 class PolicyBundle:
     """A loaded bundle: the frozen encoder, the actor-critic and the semantics around them."""
 
@@ -330,19 +321,13 @@ class PolicyBundle:
 
     def encoder_input(self, image: np.ndarray, bgr: bool = False) -> np.ndarray:
         """One camera frame (H, W, 3) uint8 of any size, RGB (or BGR with bgr=True) -> (1, S, S, 3) uint8 RGB at
-        the encoder's size S: the centred square, resized with antialiased bilinear interpolation.
+        the encoder's size S: the centred square, resized as uint8 (learner.encoder.center_crop_resize).
 
-        Resizing the uint8 pixels (torch's fast path) before any float conversion, and swapping channels only
-        after it, keeps a 640x480 frame well under a millisecond; the result differs from resizing floats by
-        uint8 rounding only."""
-        square = center_square(image)
-        size = self.encoder.image_size
+        Channels are swapped only after the resize, on S x S pixels instead of the camera's."""
         with warnings.catch_warnings():  # a read-only view of the message's buffer: only ever read
             warnings.simplefilter("ignore", UserWarning)
-            x = torch.from_numpy(square).permute(2, 0, 1)[None]  # (1, 3, S', S'), channels-last in memory
-        if x.shape[-1] != size:
-            x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
-        pixels = x.permute(0, 2, 3, 1).numpy()
+            x = torch.from_numpy(image).permute(2, 0, 1)[None]  # (1, 3, H, W), channels-last in memory
+        pixels = center_crop_resize(x, self.encoder.image_size).permute(0, 2, 3, 1).numpy()
         return np.ascontiguousarray(pixels[..., ::-1] if bgr else pixels)
 
     def embed(self, image: np.ndarray, bgr: bool = False) -> np.ndarray:

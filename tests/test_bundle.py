@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from learner.bundle import BundleError, center_square, export_bundle, load_bundle, urdf_joint_limits
+from learner.bundle import BundleError, export_bundle, load_bundle, urdf_joint_limits
 from learner.checkpoint import load_policy, save_checkpoint
 from learner.encoder import load_encoder
 from learner.actor_critic import ActorCritic, ActorCriticSpec
@@ -53,11 +53,10 @@ def test_bundle_is_self_contained_and_acts_like_the_checkpoint(bundle_dir):
     embedding = bundle.embed(frame)
     np.testing.assert_allclose(embedding, encoder.encode(frame[None, :, 16:80])[0], atol=1e-5)
     np.testing.assert_array_equal(bundle.embed(np.ascontiguousarray(frame[:, :, ::-1]), bgr=True), embedding)
-    # A camera-sized frame: resized as uint8, close to the encoder's own float resize.
+    # A camera-sized frame: cropped and resized as the encoder's own preprocessing does.
     camera = np.repeat(np.repeat(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), 10, 0), 10, 1)  # 480x640
-    ours, theirs = bundle.embed(camera), encoder.encode(center_square(camera)[None].copy())[0]
     assert bundle.encoder_input(camera).shape == (1, 64, 64, 3)
-    assert np.dot(ours, theirs) / np.linalg.norm(ours) / np.linalg.norm(theirs) > 0.999
+    np.testing.assert_allclose(bundle.embed(camera), encoder.encode(camera[None])[0], atol=1e-5)
     q = np.array([0.0, -0.79, 0.0, -2.1, 0.0, 2.09, -2.36, 0.035, 0.035])
     qd = rng.normal(size=9)
     proprio = bundle.observation.proprio(q, qd)

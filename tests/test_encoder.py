@@ -7,7 +7,8 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from learner.encoder import FrozenEncoder, fastest_single_frame_encoder, load_encoder, load_vit, preprocess
+from learner.encoder import (IMAGENET_STD, FrozenEncoder, center_crop_resize, fastest_single_frame_encoder, load_encoder,
+                             load_vit, normalize, preprocess)
 from learner.image_data import SimFrames
 from learner.vit import VIT_CONFIGS, ViTConfig, VisionTransformer
 
@@ -46,6 +47,10 @@ def test_preprocess_centre_crops_and_resizes(frames):
     np.testing.assert_allclose(preprocess(wide, 64), preprocess(frames, 64))
     big = np.repeat(np.repeat(frames, 2, axis=1), 2, axis=2)  # 128x128, each pixel doubled
     assert (preprocess(big, 64) - preprocess(frames, 64)).abs().mean() < 0.1  # resized, not cropped
+    # The integer resize (fixed-point weights, rounded) stays within one grey level of resizing in float.
+    in_float = normalize(center_crop_resize(torch.as_tensor(big).permute(0, 3, 1, 2).float() / 255, 64))
+    grey_levels = (preprocess(big, 64) - in_float).abs() * torch.tensor(IMAGENET_STD)[:, None, None] * 255
+    assert grey_levels.max() <= 1.0
     with pytest.raises(ValueError, match="uint8"):
         preprocess(frames.astype(np.float32), 64)
     with pytest.raises(ValueError, match=r"\(N, H, W, 3\)"):
