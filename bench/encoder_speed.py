@@ -1,13 +1,16 @@
 """Frozen-encoder forward speed: images/s at batch 1, 16, 64 for the CPU default and MVP's ViT-S/16@224, fp32 and
-bf16, with achieved GFLOP/s as a fraction of the matmul peak measured in the same run.
+bf16, eager torch and inductor-compiled ("torch-compile"), with achieved GFLOP/s as a fraction of the bf16 or
+fp32 matmul peak (2048x2048) measured right before and after each measurement.
 
-    python bench/encoder_speed.py [--configs a,b] [--batches 1,16,64] [--seconds 2] [--threads 2]
-Prints one JSON line. Figures are medians of repeated timed windows; the machine may be shared, so compare
-ratios from one run, not absolute numbers across runs.
+    python bench/encoder_speed.py [--configs a,b] [--batches 1,16,64] [--runtimes torch,torch-compile]
+        [--seconds 2] [--threads 2]
+Prints one JSON line (and each row on stderr as it is measured). Figures are medians of repeated timed windows;
+this machine's peak moves by 1.5x from minute to minute, so each row carries its own peak and fraction.
 """
 import argparse
 import json
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -47,33 +50,39 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--configs", default=f"{DEFAULT_CONFIG},vit_small_patch16_224")
     parser.add_argument("--batches", default="1,16,64")
+    parser.add_argument("--runtimes", default="torch,torch-compile", help="FrozenEncoder runtimes (torch ones)")
     parser.add_argument("--seconds", type=float, default=2.0, help="timing per measurement")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    # Peaks before and after the encoders; the larger is the reference (a busy neighbour only lowers them).
-    peaks = {p: matmul_peak(dt, args.seconds) for p, dt in (("fp32", torch.float32), ("bf16", torch.bfloat16))}
     rng = np.random.default_rng(0)
-    results = []
+    batches = list(map(int, args.batches.split(",")))
+    results, peaks_seen = [], {"fp32": [], "bf16": []}
     for name in args.configs.split(","):
         config = VIT_CONFIGS[name]
-        images = rng.integers(0, 256, (max(map(int, args.batches.split(","))), config.image_size,
-                                       config.image_size, 3), dtype=np.uint8)
-        for precision in ("fp32", "bf16"):
-            torch.manual_seed(0)
-            enc = FrozenEncoder(VisionTransformer(config), precision=precision, device="cpu")
-            for batch in map(int, args.batches.split(",")):
-                s = timed(lambda: enc.encode(images[:batch]), args.seconds)
-                gflops = forward_flops(config) * batch / s / 1e9
-                results.append({"config": name, "precision": precision, "batch": batch,
-                                "images_per_s": round(batch / s, 1), "gflop_per_s": round(gflops, 1),
-                                "fraction_of_peak": gflops})
-    for p, dt in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
-        peaks[p] = max(peaks[p], matmul_peak(dt, args.seconds))
-    for r in results:
-        r["fraction_of_peak"] = round(r["fraction_of_peak"] / peaks[r["precision"]], 3)
+        images = rng.integers(0, 256, (max(batches), config.image_size, config.image_size, 3), dtype=np.uint8)
+        for runtime in args.runtimes.split(","):
+            for precision, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+                torch.manual_seed(0)
+                enc = FrozenEncoder(VisionTransformer(config), precision=precision, device="cpu", runtime=runtime)
+                for batch in batches:
+                    started = time.perf_counter()
+                    enc.encode(images[:batch])  # a compiled runtime compiles this batch size here
+                    first_call_s = time.perf_counter() - started
+                    # The peak is measured right before and after, so that both see the same neighbours.
+                    before = matmul_peak(dtype, args.seconds / 2)
+                    s = timed(lambda: enc.encode(images[:batch]), args.seconds)
+                    peak = (before + matmul_peak(dtype, args.seconds / 2)) / 2
+                    peaks_seen[precision].append(peak)
+                    gflops = forward_flops(config) * batch / s / 1e9
+                    results.append({"config": name, "runtime": runtime, "precision": precision, "batch": batch,
+                                    "images_per_s": round(batch / s, 1), "gflop_per_s": round(gflops, 1),
+                                    "peak_gflop_per_s": round(peak, 1), "fraction_of_peak": round(gflops / peak, 3),
+                                    "first_call_s": round(first_call_s, 2)})
+                    print(json.dumps(results[-1]), file=sys.stderr, flush=True)
     print(json.dumps({"bench": "encoder_speed", "threads": args.threads,
-                      "matmul_peak_gflop_per_s": {k: round(v, 1) for k, v in peaks.items()},
+                      "matmul_peak_gflop_per_s": {k: {"min": round(min(v), 1), "max": round(max(v), 1)}
+                                                  for k, v in peaks_seen.items() if v},
                       "gflop_per_image": {n: round(forward_flops(VIT_CONFIGS[n]) / 1e9, 3)
                                           for n in args.configs.split(",")},
                       "results": results}))

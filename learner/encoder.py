@@ -24,7 +24,7 @@ PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 RANDOM_SEED = 0
 """Seed of the "random" encoder, so that every run's random baseline is the same network."""
 
-RUNTIMES = ("torch", "onnxruntime", "onnxruntime-int8")
+RUNTIMES = ("torch", "torch-compile", "onnxruntime", "onnxruntime-int8")
 INT8_TOLERANCE = 0.02
 """Largest median relative error of int8 embeddings against fp32 at which fastest_single_frame_encoder picks
 the int8 runtime (on this machine int8 errs by 0.45%, bf16 by 0.5%)."""
@@ -83,6 +83,10 @@ class FrozenEncoder:
     "onnxruntime-int8": the same with weights quantised to int8 and activations quantised per call (ONNX
     Runtime's dynamic quantisation): a quarter of the weight bytes, about 2x fp32's speed for one frame here,
     and embeddings within about 0.5% of fp32's, as close as bf16's.
+    "torch-compile": torch with the ViT compiled by inductor, weights frozen into the graph. For ViT-S/16@224
+    batches that is about 1.3-1.6x torch's speed here (attention is then most of what remains); for the CPU
+    default it gains nothing. Batches are padded to a power of two (at most max_batch), and each such size
+    compiles on its first call, about 15 s here: a runtime for long-running batch work, not for start-up.
     onnx_model: for the onnxruntime runtimes, `vit` already exported by export_onnx (the export takes seconds:
     fastest_single_frame_encoder makes one for both); None exports it here.
     """
@@ -107,6 +111,12 @@ class FrozenEncoder:
         self.max_batch = max_batch
         self.runtime = runtime
         self._session = None
+        self._compiled = None
+        if runtime == "torch-compile":
+            # dynamic=False: one graph per padded batch size, each specialised to its shapes. Every encoder's
+            # graphs count against the recompile limit of VisionTransformer.forward's one code object (8).
+            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
+            self._compiled = torch.compile(self.vit, dynamic=False)
         if onnx:
             model = onnx_model if onnx_model is not None else export_onnx(self.vit)
             self._session = onnx_session(model, threads, int8=runtime == "onnxruntime-int8")
@@ -129,11 +139,28 @@ class FrozenEncoder:
             x = preprocess(images, self.image_size)
             if self._session is not None:
                 return self._session.run(None, {"images": x.numpy()})[0]
-            out = [
-                self.vit(chunk.to(device=self.device, dtype=self.dtype)).float().cpu()
-                for chunk in x.split(self.max_batch)
-            ]
+            out = [self._forward(chunk.to(device=self.device, dtype=self.dtype)).float().cpu()
+                   for chunk in x.split(self.max_batch)]
         return torch.cat(out).numpy() if out else np.zeros((0, self.embed_dim), np.float32)
+
+
+    def warm_up(self) -> None:
+        """Runs every batch size that needs a first-call set-up (torch-compile: each padded size up to max_batch),
+        so that a node pays it before it serves."""
+        sizes = sorted({min(1 << k, self.max_batch) for k in range(self.max_batch.bit_length())})
+        for n in sizes if self._compiled is not None else [1]:
+            self.encode(np.zeros((n, self.image_size, self.image_size, 3), np.uint8))
+
+    def _forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (n, 3, S, S) preprocessed, n <= max_batch -> (n, D)."""
+        if self._compiled is None:
+            return self.vit(x)
+        padded = min(1 << (len(x) - 1).bit_length(), self.max_batch)
+        from torch._inductor import config as inductor_config  # loaded by torch.compile, not by torch
+
+        # Graphs compile lazily, on a batch size's first call; torch.compile(options=...) does not reach freezing.
+        with inductor_config.patch(freezing=True):
+            return self._compiled(F.pad(x, (0, 0, 0, 0, 0, 0, 0, padded - len(x))))[:len(x)]
 
 
 def fastest_single_frame_encoder(make_vit: Callable[[], VisionTransformer], precision: str = "auto",

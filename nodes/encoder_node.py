@@ -35,6 +35,10 @@ class EncoderNodeConfig:
     """longest wait for a fuller batch after the oldest pending image batch arrived"""
     precision: str = "auto"
     """"auto" (bf16 where the CPU computes it natively), "fp32" or "bf16" """
+    runtime: str = "torch"
+    """one of learner.encoder.RUNTIMES: "torch", or "torch-compile" (inductor: ~1.1-1.6x faster batches of
+    ViT-S/16@224 here, no gain for the CPU default; compiles one graph per power-of-two batch size at start-up,
+    ~12 s each); the onnxruntime ones suit single frames, not batches"""
     torch_threads: int = 1
     """torch threads of the forward pass"""
     diagnostics_period_s: float = 5.0
@@ -50,7 +54,10 @@ class EncoderNode(PrecontrolNode):
         super().__init__("encoder", EncoderNodeConfig)
         c = self.config
         torch.set_num_threads(c.torch_threads)
-        self.encoder = load_encoder(c.encoder, precision=c.precision)
+        self.encoder = load_encoder(c.encoder, precision=c.precision, runtime=c.runtime)
+        started = time.monotonic()
+        self.encoder.warm_up()
+        self.get_logger().info(f"encoder runtime {c.runtime!r} ready in {time.monotonic() - started:.1f} s")
         self.diagnostics = Diagnostics(self, self.get_fully_qualified_name().strip("/").replace("/", "_"))
         namespaces = list(c.sim_namespaces) or [""]
         self.pending: dict[str, tuple[ImageBatch, np.ndarray, float]] = {}  # namespace -> newest waiting batch

@@ -145,6 +145,17 @@ def test_onnxruntime_runtime_matches_torch_fp32(frames):
         FrozenEncoder(vit, runtime="tensorrt")
 
 
+def test_torch_compile_runtime_matches_eager_at_any_batch(frames):
+    """Inductor-compiled with frozen weights: the same embeddings as eager torch; batches that are not a power of
+    two are padded, and the padding never reaches the result."""
+    torch.manual_seed(0)
+    vit = VisionTransformer(ViTConfig(image_size=32, patch_size=16, embed_dim=64, depth=2, num_heads=2))
+    eager = FrozenEncoder(vit, precision="fp32", device="cpu")
+    compiled = FrozenEncoder(vit, precision="fp32", device="cpu", runtime="torch-compile", max_batch=4)
+    for batch in (frames[:3], frames[:7]):  # 3 -> one padded chunk of 4; 7 -> chunks of 4 and 3
+        np.testing.assert_allclose(compiled.encode(batch), eager.encode(batch), atol=1e-4, rtol=1e-4)
+
+
 def test_onnxruntime_int8_runtime_stays_close_to_fp32(frames):
     """int8 weights (the policy node's fastest CPU runtime): embeddings of simulator frames within 2% of fp32's,
     as close as bf16's; fastest_single_frame_encoder measures it beside the other two."""
