@@ -8,6 +8,7 @@ episodes (each reset draws a new goal, so no goal appears in both splits). Raw p
 Prints a table and one JSON line; writes probe.json and probe.png (predicted vs true, test split) to --out.
 """
 import argparse
+import hashlib
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -19,6 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+import sim as sim_package  # noqa: E402
 from learner.encoder import load_encoder  # noqa: E402
 
 # FrankaReach's oracle state: proprio (18), then hand (3), goal (3), goal - hand (3) (sim/tasks.py).
@@ -70,14 +72,25 @@ def collect_frames(cfg: ProbeConfig, image_size: int) -> dict[str, np.ndarray]:
     return out
 
 
+def sim_fingerprint() -> str:
+    """A digest of the simulator's sources and assets: frames cached from another scene or camera are stale."""
+    root = Path(sim_package.__file__).parent
+    digest = hashlib.sha256()
+    for path in sorted(p for p in root.rglob("*") if p.is_file() and "__pycache__" not in p.parts):
+        digest.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
 def load_or_collect(cfg: ProbeConfig, image_size: int, cache: Path | None) -> dict[str, np.ndarray]:
-    """collect_frames, or its earlier result from cache (an .npz written by a run with the same configuration)."""
-    stamp = json.dumps(dict(asdict(cfg), image_size=image_size), sort_keys=True)
+    """collect_frames, or its earlier result from cache (an .npz written by a run with the same configuration and
+    the same simulator); a cache of anything else is collected afresh and overwritten."""
+    stamp = json.dumps(dict(asdict(cfg), image_size=image_size, sim=sim_fingerprint()), sort_keys=True)
     if cache is not None and cache.is_file():
         with np.load(cache, allow_pickle=False) as f:
-            if str(f["config"]) != stamp:
-                raise ValueError(f"{cache} holds frames of another probe configuration: {f['config']} vs {stamp}")
-            return {k: f[k] for k in f.files if k != "config"}
+            if str(f["config"]) == stamp:
+                return {k: f[k] for k in f.files if k != "config"}
+            print(f"[probe] {cache} holds frames of another configuration or simulator ({f['config']}): "
+                  "collecting afresh", flush=True)
     start = time.perf_counter()
     data = collect_frames(cfg, image_size)
     print(f"[probe] {len(data['images'])} frames of {cfg.episodes} episodes in {time.perf_counter() - start:.0f} s",

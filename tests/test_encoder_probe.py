@@ -1,7 +1,7 @@
-"""The probe's regression: ridge in dual form recovers linear maps and R^2 scores them."""
+"""The probe: ridge in dual form recovers linear maps and R^2 scores them; cached frames are never stale."""
 import numpy as np
 
-from learner.probe import r2, ridge_fit_predict
+from learner.probe import ProbeConfig, load_or_collect, r2, ridge_fit_predict, sim_fingerprint
 
 
 def test_ridge_recovers_a_linear_map_and_r2_scores_it():
@@ -18,3 +18,18 @@ def test_ridge_recovers_a_linear_map_and_r2_scores_it():
     assert r2(target[40:], ridge_fit_predict(wide[:40], target[:40], wide[40:], lam=1e-8)) < 1.0
     shrunk = ridge_fit_predict(wide[:40], target[:40], wide[40:], lam=1e6)
     np.testing.assert_allclose(shrunk, np.broadcast_to(target[:40].mean(0), shrunk.shape), atol=1e-3)
+
+
+def test_frame_cache_is_reused_only_for_the_same_configuration_and_simulator(tmp_path):
+    """Frames cached before a change of scene or camera would probe the old view: they are collected afresh."""
+    cfg = ProbeConfig(episodes=2, frames_per_episode=1, num_envs=2)
+    cache = tmp_path / "frames.npz"
+    np.savez(cache, config=np.array("frames of another simulator"), images=np.zeros((2, 16, 16, 3), np.uint8))
+    fresh = load_or_collect(cfg, 16, cache)
+    assert fresh["images"].shape == (2, 16, 16, 3) and fresh["images"].any()  # rendered, not the stale zeros
+    with np.load(cache) as f:
+        assert sim_fingerprint() in str(f["config"])
+    written = cache.stat().st_mtime_ns
+    again = load_or_collect(cfg, 16, cache)
+    assert cache.stat().st_mtime_ns == written  # read, not collected and rewritten
+    np.testing.assert_array_equal(again["images"], fresh["images"])
