@@ -84,9 +84,9 @@ class FrozenEncoder:
     Runtime's dynamic quantisation): a quarter of the weight bytes, about 2x fp32's speed for one frame here,
     and embeddings within about 0.5% of fp32's, as close as bf16's.
     "torch-compile": torch with the ViT compiled by inductor, weights frozen into the graph. For ViT-S/16@224
-    batches that is about 1.3-1.6x torch's speed here (attention is then most of what remains); for the CPU
-    default it gains nothing. Batches are padded to a power of two (at most max_batch), and each such size
-    compiles on its first call, about 15 s here: a runtime for long-running batch work, not for start-up.
+    batches that is 1.1-1.6x torch's speed here (attention is then most of what remains); for the CPU default
+    it gains nothing. Batches are padded to a power of two (at most max_batch), and each such size compiles on
+    its first call (or in warm_up), 10-20 s here: a runtime for long-running batch work, not for start-up.
     onnx_model: for the onnxruntime runtimes, `vit` already exported by export_onnx (the export takes seconds:
     fastest_single_frame_encoder makes one for both); None exports it here.
     """
@@ -143,7 +143,6 @@ class FrozenEncoder:
                    for chunk in x.split(self.max_batch)]
         return torch.cat(out).numpy() if out else np.zeros((0, self.embed_dim), np.float32)
 
-
     def warm_up(self) -> None:
         """Runs every batch size that needs a first-call set-up (torch-compile: each padded size up to max_batch),
         so that a node pays it before it serves."""
@@ -155,9 +154,9 @@ class FrozenEncoder:
         """x: (n, 3, S, S) preprocessed, n <= max_batch -> (n, D)."""
         if self._compiled is None:
             return self.vit(x)
-        padded = min(1 << (len(x) - 1).bit_length(), self.max_batch)
         from torch._inductor import config as inductor_config  # loaded by torch.compile, not by torch
 
+        padded = min(1 << (len(x) - 1).bit_length(), self.max_batch)
         # Graphs compile lazily, on a batch size's first call; torch.compile(options=...) does not reach freezing.
         with inductor_config.patch(freezing=True):
             return self._compiled(F.pad(x, (0, 0, 0, 0, 0, 0, 0, padded - len(x))))[:len(x)]

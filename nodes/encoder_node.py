@@ -38,7 +38,7 @@ class EncoderNodeConfig:
     runtime: str = "torch"
     """one of learner.encoder.RUNTIMES: "torch", or "torch-compile" (inductor: ~1.1-1.6x faster batches of
     ViT-S/16@224 here, no gain for the CPU default; compiles one graph per power-of-two batch size at start-up,
-    ~12 s each); the onnxruntime ones suit single frames, not batches"""
+    10-20 s each); the onnxruntime ones suit single frames, not batches"""
     torch_threads: int = 1
     """torch threads of the forward pass"""
     diagnostics_period_s: float = 5.0
