@@ -146,9 +146,13 @@ class FrozenEncoder:
     def warm_up(self) -> None:
         """Runs every batch size that needs a first-call set-up (torch-compile: each padded size up to max_batch),
         so that a node pays it before it serves."""
-        sizes = sorted({min(1 << k, self.max_batch) for k in range(self.max_batch.bit_length())})
+        sizes = sorted({self._padded_size(n) for n in range(1, self.max_batch + 1)})
         for n in sizes if self._compiled is not None else [1]:
             self.encode(np.zeros((n, self.image_size, self.image_size, 3), np.uint8))
+
+    def _padded_size(self, n: int) -> int:
+        """The batch size a compiled graph runs for n images: the next power of two, at most max_batch."""
+        return min(1 << (n - 1).bit_length(), self.max_batch)
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (n, 3, S, S) preprocessed, n <= max_batch -> (n, D)."""
@@ -156,7 +160,7 @@ class FrozenEncoder:
             return self.vit(x)
         from torch._inductor import config as inductor_config  # loaded by torch.compile, not by torch
 
-        padded = min(1 << (len(x) - 1).bit_length(), self.max_batch)
+        padded = self._padded_size(len(x))
         # Graphs compile lazily, on a batch size's first call; torch.compile(options=...) does not reach freezing.
         with inductor_config.patch(freezing=True):
             return self._compiled(F.pad(x, (0, 0, 0, 0, 0, 0, 0, padded - len(x))))[:len(x)]
