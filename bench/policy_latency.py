@@ -9,6 +9,8 @@ reports p50 / p99 (ms) of:
   the first command the node computed from that image. Includes DDS both ways, decoding, the encoder, the
   policy, the safety filter and the wait for the next tick of the fixed-rate command timer (up to 1 / rate).
 - node_image_to_command: node-internal, image received -> that command published (same, less DDS).
+- image_in: the image's stamp -> the node's receive time; command_out: the node's publish -> the receive time here
+  (both DDS, serialisation and each process's executor; the clocks are this machine's one wall clock).
 - embed: node-internal, the encoder thread's time per frame (crop, resize, ViT); embed_cpu: that thread's CPU
   time per frame, about what embed takes on an otherwise idle core (this machine is shared: see load_average).
 Prints one JSON line.
@@ -84,7 +86,10 @@ def measure(bundle: Path, workdir: Path, seconds: float, rate: float, precision:
         stop(policy), stop(standin)
     end_to_end = [(received_ns[t["command"]] - t["image_stamp_ns"]) / 1e6 for t in window
                   if t["command"] in received_ns]
-    return {"end_to_end_ms": stats(end_to_end),
+    # Where the DDS part goes: stamp -> the node's receive time, and the node's publish -> our receive time.
+    image_in = [(t["published_ns"] - t["image_stamp_ns"]) / 1e6 - t["image_to_command_ms"] for t in window]
+    command_out = [(received_ns[t["command"]] - t["published_ns"]) / 1e6 for t in window if t["command"] in received_ns]
+    return {"end_to_end_ms": stats(end_to_end), "image_in_ms": stats(image_in), "command_out_ms": stats(command_out),
             **{f"node_{k}": stats([t[k] for t in window]) for k in ("image_to_command_ms", "wait_ms", "encode_ms",
                                                                      "embedded_to_command_ms")},
             "embed_ms": status["inference_ms"]["embed"], "embed_cpu_ms": status["inference_ms"]["embed_cpu"],
