@@ -57,11 +57,6 @@ class ImitationProbeConfig:
     """Seeds the envs, the network and the expert's share."""
 
 
-def expert_success(env, expert, episodes: int) -> float:
-    """The expert's own success rate on `env`: what imitation can reach at best."""
-    return evaluate(env, expert.act, episodes).success_rate
-
-
 def imitate(cfg: ImitationProbeConfig, features: str, precision: str = "auto", log=print) -> dict:
     """DAgger on one feature set -> {"iterations": [{iteration, samples, loss, success, return}], "expert_success",
     "best_success", "final_success", "minutes"}."""
@@ -89,7 +84,7 @@ def imitate(cfg: ImitationProbeConfig, features: str, precision: str = "auto", l
         observations: list[dict[str, torch.Tensor]] = []
         labels: list[np.ndarray] = []
         rows, started = [], time.perf_counter()
-        reference = expert_success(env, expert, cfg.eval_episodes)
+        reference = evaluate(env, expert.act, cfg.eval_episodes).success_rate  # what imitation can reach at best
         for iteration in range(cfg.iterations):
             expert_share = 1.0 if iteration == 0 else 0.5**iteration
             obs = env.reset()
@@ -107,10 +102,10 @@ def imitate(cfg: ImitationProbeConfig, features: str, precision: str = "auto", l
             result = evaluate(env, policy, cfg.eval_episodes)
             rows.append({"iteration": iteration, "samples": len(target), "loss": round(loss, 5),
                          "success": result.success_rate, "return": round(result.mean_return, 1)})
-            elapsed = time.perf_counter() - started
-            log(f"[imitation] {features}: iteration {iteration + 1}/{cfg.iterations} success "
+            elapsed, done = time.perf_counter() - started, iteration + 1
+            log(f"[imitation] {features}: iteration {done}/{cfg.iterations} success "
                 f"{result.success_rate:.2f} (expert {reference:.2f}), loss {loss:.4f} on {len(target):,} samples, "
-                f"{format_duration(elapsed)}, ETA {format_duration(elapsed / (iteration + 1) * (cfg.iterations - iteration - 1))}")
+                f"{format_duration(elapsed)}, ETA {format_duration(elapsed / done * (cfg.iterations - done))}")
     finally:
         expert.close()
         env.close()
