@@ -29,7 +29,7 @@ import torch  # noqa: E402
 from learner.actor_critic import ActorCritic, ActorCriticSpec  # noqa: E402
 from learner.encoder import load_encoder  # noqa: E402
 from learner.evaluate import evaluate  # noqa: E402
-from learner.train import PolicyObservation, deterministic_policy, field_docs, format_duration  # noqa: E402
+from learner.train import PolicyObservation, add_config_arguments, deterministic_policy, format_duration  # noqa: E402
 
 STATE = "state"
 """The feature set name of the oracle state (the upper bound); any other name is a load_encoder source."""
@@ -150,15 +150,13 @@ def save_figure(path: Path, results: dict[str, dict], task: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--features", default=f"{STATE},default,random",
                         help=f"comma-separated: {STATE!r} (oracle state) or load_encoder sources")
     parser.add_argument("--precision", default="auto", help="encoder precision: auto, fp32, bf16")
     parser.add_argument("--out", default="runs/imitation")
-    docs = field_docs(ImitationProbeConfig)
-    for name, field in ImitationProbeConfig.__dataclass_fields__.items():
-        parser.add_argument("--" + name.replace("_", "-"), dest=name, type=type(field.default), default=field.default,
-                            help=f"{docs.get(name, '')} (default {field.default})")
+    add_config_arguments(parser, ImitationProbeConfig)
     args = parser.parse_args(argv)
     cfg = ImitationProbeConfig(**{k: getattr(args, k) for k in ImitationProbeConfig.__dataclass_fields__})
     out = Path(args.out)

@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 
 import sim as sim_package  # noqa: E402
 from learner.encoder import load_encoder  # noqa: E402
+from learner.train import add_config_arguments  # noqa: E402
 
 # FrankaReach's oracle state: proprio (18), then hand (3), goal (3), goal - hand (3) (sim/tasks.py).
 PROPRIO_DIM = 18
@@ -209,14 +210,14 @@ def save_figure(path: Path, results: dict, data: dict, test: np.ndarray) -> None
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="linear probe of frozen encoders on FrankaReach goal positions")
+    parser = argparse.ArgumentParser(description="linear probe of frozen encoders on FrankaReach goal positions",
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--encoders", default="default,random", help="load_encoder sources, comma-separated")
     parser.add_argument("--precision", default="auto")
     parser.add_argument("--out", default="runs/probe")
     parser.add_argument("--frames", default="", help="an .npz cache of the collected frames (read if present)")
     parser.add_argument("--collect-only", action="store_true", help="collect (and cache) the frames, then stop")
-    for name, field in ProbeConfig.__dataclass_fields__.items():
-        parser.add_argument("--" + name.replace("_", "-"), dest=name, type=type(field.default), default=field.default)
+    add_config_arguments(parser, ProbeConfig)
     args = parser.parse_args(argv)
     cfg = ProbeConfig(**{k: getattr(args, k) for k in ProbeConfig.__dataclass_fields__})
     encoders = {source: load_encoder(source, precision=args.precision) for source in args.encoders.split(",")}

@@ -305,21 +305,26 @@ def field_docs(cls) -> dict[str, str]:
 DERIVED_PPO_FIELDS = ("num_iterations", "seed")
 
 
+def add_config_arguments(parser, cls, skip: tuple[str, ...] = ()) -> None:
+    """One --flag per field of the dataclass `cls` (booleans as --flag / --no-flag), its docstring as the help,
+    on an argparse parser or argument group; fields named in `skip` get none."""
+    docs = {name: doc.replace("%", "%%") for name, doc in field_docs(cls).items()}  # argparse %-formats help
+    for field in dataclasses.fields(cls):
+        if field.name in skip:
+            continue
+        flag = "--" + field.name.replace("_", "-")
+        if field.type is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default,
+                                help=docs.get(field.name, ""))
+        else:
+            parser.add_argument(flag, type=field.type, default=field.default, help=docs.get(field.name, ""))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="precontrol-train", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for cls, group_name in ((TrainConfig, "training"), (PPOConfig, "PPO")):
-        group = parser.add_argument_group(group_name)
-        docs = {name: doc.replace("%", "%%") for name, doc in field_docs(cls).items()}  # argparse %-formats help
-        for field in dataclasses.fields(cls):
-            if cls is PPOConfig and field.name in DERIVED_PPO_FIELDS:
-                continue
-            flag = "--" + field.name.replace("_", "-")
-            if field.type is bool:
-                group.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default,
-                                   help=docs.get(field.name, ""))
-            else:
-                group.add_argument(flag, type=field.type, default=field.default, help=docs.get(field.name, ""))
+    add_config_arguments(parser.add_argument_group("training"), TrainConfig)
+    add_config_arguments(parser.add_argument_group("PPO"), PPOConfig, skip=DERIVED_PPO_FIELDS)
     return parser
 
 
