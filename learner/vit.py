@@ -6,8 +6,9 @@ norm2 / mlp.fc1 / mlp.fc2, norm), so MVP's released checkpoints load into it unc
 from dataclasses import asdict, dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+
+from learner.attention import qkv_attention
 
 
 @dataclass(frozen=True)
@@ -100,10 +101,7 @@ class Attention(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (N, T, D) -> (N, T, D)."""
-        n, t, d = x.shape
-        qkv = self.qkv(x).reshape(n, t, 3, self.num_heads, d // self.num_heads).permute(2, 0, 3, 1, 4)
-        x = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])
-        return self.proj(x.transpose(1, 2).reshape(n, t, d))
+        return self.proj(qkv_attention(self.qkv(x), self.num_heads))
 
 
 class Mlp(nn.Module):
