@@ -32,6 +32,9 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 # Keys that MVP/MAE/timm checkpoints may carry besides the encoder: decoders and classification heads.
 IGNORED_PREFIXES = ("decoder_", "mask_token", "head.", "fc_norm.")
+# normalize(x / 255) = x * _PIXEL_SCALE + _PIXEL_SHIFT per channel, both (3, 1, 1) float32.
+_PIXEL_SCALE = 1 / (255 * torch.tensor(IMAGENET_STD)[:, None, None])
+_PIXEL_SHIFT = -torch.tensor(IMAGENET_MEAN)[:, None, None] / torch.tensor(IMAGENET_STD)[:, None, None]
 
 
 def normalize(x: torch.Tensor) -> torch.Tensor:
@@ -61,7 +64,9 @@ def preprocess(images: np.ndarray | torch.Tensor, size: int) -> torch.Tensor:
     # Resized while still uint8: torch's integer kernel on the channels-last view is ~8x faster than the float
     # one for a 640x480 frame (0.2 against 1.7 ms here), and rounds only what any camera pipeline rounds.
     x = center_crop_resize(images.permute(0, 3, 1, 2), size)
-    return normalize(x.float().div_(255.0))
+    # normalize(x / 255) as one multiply-add straight from uint8: half the time of the three passes (3 against 7
+    # ms for 16 frames of 224 px here), equal to within 5e-7.
+    return torch.addcmul(_PIXEL_SHIFT, x, _PIXEL_SCALE)
 
 
 def default_dtype(device: torch.device) -> torch.dtype:
