@@ -212,9 +212,17 @@ void attend_head(const uint16_t* q, const uint16_t* k, const uint16_t* v, int64_
             uint16_t* prow = s.probs + i * Tk;
             const __m512 row_shift = _mm512_set1_ps(shift[i]);
             __m512 sum = _mm512_setzero_ps();
-            for (int j = 0; j < Tp; j += 16) {
-                __m512 e = exp2_approx(_mm512_fmsub_ps(_mm512_load_ps(srow + j), to_log2, row_shift));
-                if (j == Tp - 16) e = _mm512_maskz_mov_ps(tail, e);
+            int j = 0;
+            for (; j + 32 <= Tp; j += 32) {  // two vectors a conversion: half the conversion's cost
+                const __m512 e0 = exp2_approx(_mm512_fmsub_ps(_mm512_load_ps(srow + j), to_log2, row_shift));
+                __m512 e1 = exp2_approx(_mm512_fmsub_ps(_mm512_load_ps(srow + j + 16), to_log2, row_shift));
+                if (j + 32 == Tp) e1 = _mm512_maskz_mov_ps(tail, e1);
+                sum = _mm512_add_ps(sum, _mm512_add_ps(e0, e1));
+                _mm512_store_si512(prow + j, (__m512i)_mm512_cvtne2ps_pbh(e1, e0));
+            }
+            if (j < Tp) {
+                const __m512 e = _mm512_maskz_mov_ps(
+                    tail, exp2_approx(_mm512_fmsub_ps(_mm512_load_ps(srow + j), to_log2, row_shift)));
                 sum = _mm512_add_ps(sum, e);
                 _mm256_store_si256((__m256i*)(prow + j), (__m256i)_mm512_cvtneps_pbh(e));
             }
