@@ -104,6 +104,12 @@ class Attention(nn.Module):
         return self.proj(qkv_attention(self.qkv(x), self.num_heads))
 
 
+def fuses_gelu(x: torch.Tensor) -> bool:
+    """Whether Mlp runs fc1 and GELU as one oneDNN op: bf16 CPU inference in eager mode."""
+    return (x.dtype == torch.bfloat16 and x.device.type == "cpu" and not (torch.is_grad_enabled() and x.requires_grad)
+            and not torch.compiler.is_compiling() and torch.backends.mkldnn.is_available())
+
+
 class Mlp(nn.Module):
     def __init__(self, dim: int, hidden_dim: int):
         super().__init__()
@@ -112,6 +118,11 @@ class Mlp(nn.Module):
         self.fc2 = nn.Linear(hidden_dim, dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (N, T, D) -> (N, T, D)."""
+        if fuses_gelu(x):
+            # oneDNN's linear with the exact GELU applied as it writes: the separate bf16 GELU took a quarter of
+            # eager ViT-S/16@224's time here. (Compiled graphs get the same fusion from inductor.)
+            return self.fc2(torch.ops.mkldnn._linear_pointwise(x, self.fc1.weight, self.fc1.bias, "gelu", [None], "none"))
         return self.fc2(self.act(self.fc1(x)))
 
 

@@ -1,5 +1,5 @@
 """learner.attention: the AMX kernel against fp32 attention, inside the ViT (eager and compiled), and the torch path
-for everything it does not take."""
+for everything it does not take; and the ViT MLP's fused GELU."""
 import pytest
 import torch
 import torch.nn.functional as F
@@ -88,3 +88,18 @@ def test_kernel_builds_into_the_cache_directory(tmp_path, monkeypatch):
     assert library.parent == tmp_path and library.stat().st_size > 0
     assert build_kernel(tmp_path) == library  # cached by the source's hash
     assert amx_kernel() is not None
+
+
+def test_mlp_fuses_gelu_in_bf16_inference_only():
+    from learner.vit import Mlp, fuses_gelu
+
+    torch.manual_seed(0)
+    mlp = Mlp(64, 256).eval()
+    x = torch.randn(2, 9, 64)
+    with torch.inference_mode():
+        exact = mlp(x)
+        assert not fuses_gelu(x) and fuses_gelu(x.bfloat16()) == torch.backends.mkldnn.is_available()
+        fused = mlp.bfloat16()(x.bfloat16()).float()
+    assert torch.nn.functional.cosine_similarity(fused.flatten(), exact.flatten(), dim=0) > 0.999
+    assert (fused - exact).abs().max() < 0.05 * exact.abs().max()
+    assert not fuses_gelu(x.bfloat16().requires_grad_())  # training keeps the autograd path
