@@ -1,11 +1,12 @@
 """Frozen-encoder forward speed: images/s at batch 1, 16, 64 for the CPU default and MVP's ViT-S/16@224, fp32 and
 bf16, eager torch and inductor-compiled ("torch-compile"), with achieved GFLOP/s as a fraction of the bf16 or
-fp32 matmul peak (2048x2048) measured right before and after each measurement.
+fp32 matmul peak (2048x2048) measured in windows interleaved with the encoder's.
 
     python bench/encoder_speed.py [--configs a,b] [--batches 1,16,64] [--runtimes torch,torch-compile]
         [--seconds 2] [--threads 2]
-Prints one JSON line (and each row on stderr as it is measured). Figures are medians of repeated timed windows;
-this machine's peak moves by 1.5x from minute to minute, so each row carries its own peak and fraction.
+Prints one JSON line (and each row on stderr as it is measured). Figures are medians of repeated timed windows.
+This machine's speed moves by 1.5-3x from minute to minute, so the encoder and the matmul alternate in short
+windows, and fraction_of_peak is the median of the per-pair ratios: each pair saw the same machine.
 """
 import argparse
 import json
@@ -27,23 +28,28 @@ def forward_flops(c: ViTConfig) -> float:
     return 2.0 * (c.depth * per_block + c.num_patches * 3 * c.patch_size**2 * d)
 
 
-def timed(fn, seconds: float, repeats: int = 5) -> float:
-    """Median seconds per call over `repeats` windows of about seconds / repeats each, after a warm-up."""
-    fn()
-    fn()
-    results = []
-    for _ in range(repeats):
-        n, start = 0, time.perf_counter()
-        while n == 0 or time.perf_counter() - start < seconds / repeats:
-            fn()
-            n += 1
-        results.append((time.perf_counter() - start) / n)
-    return statistics.median(results)
+def seconds_per_call(fn, seconds: float) -> float:
+    """Seconds per call over one window of about `seconds` (at least one call)."""
+    n, start = 0, time.perf_counter()
+    while n == 0 or time.perf_counter() - start < seconds:
+        fn()
+        n += 1
+    return (time.perf_counter() - start) / n
 
 
-def matmul_peak(dtype: torch.dtype, seconds: float, n: int = 2048) -> float:
+def interleaved(encode, flop: float, dtype: torch.dtype, seconds: float, repeats: int = 10,
+                n: int = 2048) -> tuple[float, float, float]:
+    """Alternating windows of encode() and of an n x n matmul at dtype, `seconds` in all -> (median seconds per
+    encode, median matmul GFLOP/s, median of the per-pair ratios of encode's GFLOP/s (flop a call) to the
+    matmul's)."""
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    return 2 * n**3 / timed(lambda: a @ b, seconds) / 1e9
+    encode(), a @ b
+    pairs = []
+    for _ in range(repeats):
+        s = seconds_per_call(encode, seconds / (2 * repeats))
+        peak = 2 * n**3 / seconds_per_call(lambda: a @ b, seconds / (2 * repeats)) / 1e9
+        pairs.append((s, peak, flop / s / 1e9 / peak))
+    return tuple(statistics.median(column) for column in zip(*pairs))
 
 
 def main() -> None:
@@ -69,15 +75,13 @@ def main() -> None:
                     started = time.perf_counter()
                     enc.encode(images[:batch])  # a compiled runtime compiles this batch size here
                     first_call_s = time.perf_counter() - started
-                    # The peak is measured right before and after, so that both see the same neighbours.
-                    before = matmul_peak(dtype, args.seconds / 2)
-                    s = timed(lambda: enc.encode(images[:batch]), args.seconds)
-                    peak = (before + matmul_peak(dtype, args.seconds / 2)) / 2
+                    s, peak, fraction = interleaved(lambda: enc.encode(images[:batch]),
+                                                    forward_flops(config) * batch, dtype, 2 * args.seconds)
                     peaks_seen[precision].append(peak)
-                    gflops = forward_flops(config) * batch / s / 1e9
                     results.append({"config": name, "runtime": runtime, "precision": precision, "batch": batch,
-                                    "images_per_s": round(batch / s, 1), "gflop_per_s": round(gflops, 1),
-                                    "peak_gflop_per_s": round(peak, 1), "fraction_of_peak": round(gflops / peak, 3),
+                                    "images_per_s": round(batch / s, 1),
+                                    "gflop_per_s": round(forward_flops(config) * batch / s / 1e9, 1),
+                                    "peak_gflop_per_s": round(peak, 1), "fraction_of_peak": round(fraction, 3),
                                     "first_call_s": round(first_call_s, 2)})
                     print(json.dumps(results[-1]), file=sys.stderr, flush=True)
     print(json.dumps({"bench": "encoder_speed", "threads": args.threads,
