@@ -1,11 +1,11 @@
 """Multi-head self-attention from a fused qkv projection, with an AMX kernel for bf16 inference on CPU.
 
 `qkv_attention` is what the ViT calls. For bf16 CPU tensors without autograd, on a CPU with AMX, and head dims of
-32 or 64, it runs learner/kernels/amx_attention.cpp (about 4x torch's CPU flash attention for ViT-S/16@224 here);
-everything else (fp32, training, GPUs, other CPUs) goes to torch's scaled_dot_product_attention. The kernel is
-compiled with g++ on first use into the cache directory (PRECONTROL_CACHE, default ~/.cache/precontrol), keyed by
-its source's hash; without a compiler or AMX the torch path serves, after one warning. PRECONTROL_AMX_ATTENTION=0
-turns the kernel off.
+32 or 64, it runs learner/kernels/amx_attention.cpp (2.1-3.1x torch's CPU flash attention for ViT-S/16@224 here:
+bench/attention_speed.py); everything else (fp32, training, GPUs, other CPUs) goes to torch's
+scaled_dot_product_attention. The kernel is compiled with g++ on first use into the cache directory
+(PRECONTROL_CACHE, default ~/.cache/precontrol), keyed by its source's hash. Without AMX the torch path serves; without a compiler too, after one warning.
+PRECONTROL_AMX_ATTENTION=0 turns the kernel off.
 """
 import ctypes
 import hashlib
