@@ -120,8 +120,8 @@ class Mlp(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (N, T, D) -> (N, T, D)."""
         if fuses_gelu(x):
-            # oneDNN's linear with the exact GELU applied as it writes: the separate bf16 GELU took a quarter of
-            # eager ViT-S/16@224's time here. (Compiled graphs get the same fusion from inductor.)
+            # oneDNN's linear with the exact GELU applied as it writes, instead of a separate bf16 pass: eager
+            # ViT-S/16@224 at batch 16, 203 against 218 ms here. (Compiled graphs get this fusion from inductor.)
             return self.fc2(torch.ops.mkldnn._linear_pointwise(x, self.fc1.weight, self.fc1.bias, "gelu", [None], "none"))
         return self.fc2(self.act(self.fc1(x)))
 
