@@ -9,29 +9,13 @@ import argparse
 import json
 import statistics
 import sys
-import time
 
 import torch
-import torch.nn.functional as F
 
-from learner.attention import amx_attention, amx_kernel
+from bench.encoder_speed import seconds_per_call
+from learner.attention import amx_attention, amx_kernel, sdpa_attention
 from learner.encoder import DEFAULT_CONFIG
 from learner.vit import VIT_CONFIGS
-
-
-def torch_attention(qkv: torch.Tensor, num_heads: int) -> torch.Tensor:
-    n, t, three_d = qkv.shape
-    q, k, v = qkv.reshape(n, t, 3, num_heads, -1).permute(2, 0, 3, 1, 4)
-    return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(n, t, three_d // 3)
-
-
-def seconds_per_call(fn, seconds: float) -> float:
-    fn()
-    n, start = 0, time.perf_counter()
-    while n == 0 or time.perf_counter() - start < seconds:
-        fn()
-        n += 1
-    return (time.perf_counter() - start) / n
 
 
 def main() -> None:
@@ -53,9 +37,11 @@ def main() -> None:
             flop = 4.0 * batch * t * t * c.embed_dim
             times = {"kernel": [], "torch": []}
             with torch.inference_mode():
+                amx_attention(qkv, c.num_heads)  # first calls set up
+                sdpa_attention(qkv, c.num_heads)
                 for _ in range(5):
                     times["kernel"].append(seconds_per_call(lambda: amx_attention(qkv, c.num_heads), args.seconds / 10))
-                    times["torch"].append(seconds_per_call(lambda: torch_attention(qkv, c.num_heads), args.seconds / 10))
+                    times["torch"].append(seconds_per_call(lambda: sdpa_attention(qkv, c.num_heads), args.seconds / 10))
             ms = {k: statistics.median(v) * 1e3 for k, v in times.items()}
             results.append({"config": name, "batch": batch, "kernel_ms": round(ms["kernel"], 3),
                             "torch_ms": round(ms["torch"], 3),

@@ -43,7 +43,8 @@ def interleaved(encode, flop: float, dtype: torch.dtype, seconds: float, repeats
     encode, median matmul GFLOP/s, median of the per-pair ratios of encode's GFLOP/s (flop a call) to the
     matmul's)."""
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    encode(), a @ b
+    encode()  # first calls set up
+    a @ b
     pairs = []
     for _ in range(repeats):
         s = seconds_per_call(encode, seconds / (2 * repeats))

@@ -64,9 +64,10 @@ def amx_kernel():
         return _kernel
     with _lock:
         if _kernel is None and not _kernel_failed:
+            if not torch.cpu._is_amx_tile_supported():  # nothing to warn about: the kernel is not for this CPU
+                _kernel_failed = True
+                return None
             try:
-                if not torch.cpu._is_amx_tile_supported():
-                    raise RuntimeError("this CPU has no AMX tiles")
                 lib = ctypes.CDLL(str(build_kernel()))
                 if lib.amx_attention_init() != 0:
                     raise RuntimeError("Linux refused the AMX tile state (arch_prctl ARCH_REQ_XCOMP_PERM)")
@@ -75,8 +76,7 @@ def amx_kernel():
                 _kernel = lib
             except Exception as error:  # the torch path serves instead
                 _kernel_failed = True
-                if torch.cpu._is_amx_tile_supported():
-                    warnings.warn(f"AMX attention kernel unavailable, using torch's: {error}", stacklevel=2)
+                warnings.warn(f"AMX attention kernel unavailable, using torch's: {error}", stacklevel=2)
     return _kernel
 
 
@@ -107,11 +107,25 @@ def kernel_available() -> bool:
     return amx_kernel() is not None
 
 
+def bf16_cpu_inference(x: torch.Tensor) -> bool:
+    """Whether x is a bf16 CPU tensor that no gradient will flow through: what the ViT's fast paths (this kernel,
+    learner.vit's fused GELU) take; training and everything else keep torch's ops and their autograd."""
+    return (x.dtype == torch.bfloat16 and x.device.type == "cpu"
+            and not (torch.is_grad_enabled() and x.requires_grad))
+
+
 def uses_kernel(qkv: torch.Tensor, num_heads: int) -> bool:
     """Whether qkv_attention runs the AMX kernel for this input."""
-    return (qkv.dtype == torch.bfloat16 and qkv.device.type == "cpu" and qkv.dim() == 3
-            and not (torch.is_grad_enabled() and qkv.requires_grad)
-            and qkv.shape[-1] // 3 // num_heads in KERNEL_HEAD_DIMS and kernel_available())
+    return (bf16_cpu_inference(qkv) and qkv.dim() == 3 and qkv.shape[-1] // 3 // num_heads in KERNEL_HEAD_DIMS
+            and kernel_available())
+
+
+def sdpa_attention(qkv: torch.Tensor, num_heads: int) -> torch.Tensor:
+    """qkv_attention by torch's scaled_dot_product_attention, at qkv's dtype: (N, T, 3 * D) -> (N, T, D)."""
+    n, t, three_d = qkv.shape
+    d = three_d // 3  # explicit, not -1: an empty batch must reshape too
+    q, k, v = qkv.reshape(n, t, 3, num_heads, d // num_heads).permute(2, 0, 3, 1, 4)
+    return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(n, t, d)
 
 
 def qkv_attention(qkv: torch.Tensor, num_heads: int) -> torch.Tensor:
@@ -119,7 +133,4 @@ def qkv_attention(qkv: torch.Tensor, num_heads: int) -> torch.Tensor:
     -> (N, T, D), softmax(q k^T / sqrt(head_dim)) v per head, heads concatenated."""
     if uses_kernel(qkv, num_heads):
         return amx_attention(qkv.contiguous(), num_heads)
-    n, t, three_d = qkv.shape
-    d = three_d // 3
-    q, k, v = qkv.reshape(n, t, 3, num_heads, d // num_heads).permute(2, 0, 3, 1, 4)
-    return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(n, t, d)
+    return sdpa_attention(qkv, num_heads)

@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from learner.attention import qkv_attention
+from learner.attention import bf16_cpu_inference, qkv_attention
 
 
 @dataclass(frozen=True)
@@ -106,8 +106,7 @@ class Attention(nn.Module):
 
 def fuses_gelu(x: torch.Tensor) -> bool:
     """Whether Mlp runs fc1 and GELU as one oneDNN op: bf16 CPU inference in eager mode."""
-    return (x.dtype == torch.bfloat16 and x.device.type == "cpu" and not (torch.is_grad_enabled() and x.requires_grad)
-            and not torch.compiler.is_compiling() and torch.backends.mkldnn.is_available())
+    return bf16_cpu_inference(x) and not torch.compiler.is_compiling() and torch.backends.mkldnn.is_available()
 
 
 class Mlp(nn.Module):

@@ -2,9 +2,8 @@
 for everything it does not take; and the ViT MLP's fused GELU."""
 import pytest
 import torch
-import torch.nn.functional as F
 
-from learner.attention import amx_attention, amx_kernel, qkv_attention, uses_kernel
+from learner.attention import amx_attention, amx_kernel, qkv_attention, sdpa_attention, uses_kernel
 from learner.vit import ViTConfig, VisionTransformer
 
 needs_amx = pytest.mark.skipif(not torch.cpu._is_amx_tile_supported(), reason="this CPU has no AMX")
@@ -12,9 +11,7 @@ needs_amx = pytest.mark.skipif(not torch.cpu._is_amx_tile_supported(), reason="t
 
 def reference(qkv: torch.Tensor, num_heads: int) -> torch.Tensor:
     """fp32 attention of a (N, T, 3D) qkv, by torch's SDPA on upcast inputs."""
-    n, t, three_d = qkv.shape
-    q, k, v = qkv.float().reshape(n, t, 3, num_heads, -1).permute(2, 0, 3, 1, 4)
-    return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(n, t, three_d // 3)
+    return sdpa_attention(qkv.float(), num_heads)
 
 
 @needs_amx
@@ -33,8 +30,7 @@ def test_kernel_is_as_accurate_as_torch_bf16(batch, tokens, heads, head_dim, thr
     finally:
         torch.set_num_threads(previous)
     exact = reference(qkv, heads)
-    q, k, v = qkv.reshape(batch, tokens, 3, heads, head_dim).permute(2, 0, 3, 1, 4)
-    torch_bf16 = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(exact.shape).float()
+    torch_bf16 = sdpa_attention(qkv, heads).float()
     assert ours.shape == exact.shape and torch.isfinite(ours).all()
     # Both round to bf16 at the end (error up to half a bf16 step of the largest outputs): ours may differ from
     # torch's by one rounding step, and must be as close to fp32 on average.
