@@ -166,7 +166,8 @@ def export_bundle(run_dir: str | Path, out_dir: str | Path, checkpoint: str | Pa
         "policy": {"file": POLICY_WEIGHTS, "actor_critic": asdict(actor_critic.spec), "deterministic": "policy mean"},
         "encoder": {"file": ENCODER_WEIGHTS, "vit_config": asdict(vit.config), "source": encoder_source,
                     "source_sha256": sha256_file(encoder_file) if encoder_file else None,
-                    "output": "CLS token before the final norm (the policy holds its own trained copy of the norm)"},
+                    "output": {"cls": "CLS token", "mean": "mean of the patch tokens"}[vit.config.pool]
+                    + " before the final norm (the policy holds its own trained copy of the norm)"},
         "training": {"train_config": train_config, "ppo_config": meta.get("ppo_config"),
                      "iteration": trainer.get("iteration"), "global_step": trainer.get("global_step")},
         "provenance": {"run_dir": str(run_dir.resolve()), "checkpoint": str(Path(stem).resolve()),

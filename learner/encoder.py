@@ -1,4 +1,5 @@
-"""Frozen visual encoders for the policy: uint8 camera images in, CLS embeddings (before the final norm) out.
+"""Frozen visual encoders for the policy: uint8 camera images in, embeddings (before the final norm) out: the CLS
+token or the patch tokens' mean, as the ViT's configuration says (ViTConfig.pool).
 
 load_encoder("default") is the MAE checkpoint shipped in learner/pretrained/; "random" is the same architecture
 with a fixed-seed random init (MVP's control baseline); a path loads an MVP checkpoint (.pth, key 'model') or a
@@ -18,8 +19,8 @@ from safetensors.torch import load_file
 
 from learner.vit import VIT_CONFIGS, ViTConfig, VisionTransformer
 
-DEFAULT_CONFIG = "vit_tiny_patch16_64"
-"""The CPU default (see learner/pretrained/manifest.json for the figures behind the choice)."""
+DEFAULT_CONFIG = "vit_tiny_d6_patch8_64"
+"""The CPU default (see learner/pretrained/encoder.json for the figures behind the choice)."""
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 RANDOM_SEED = 0
 """Seed of the "random" encoder, so that every run's random baseline is the same network."""
@@ -139,7 +140,7 @@ class FrozenEncoder:
         return {k: v.clone() for k, v in self._final_norm.items()}
 
     def encode(self, images: np.ndarray | torch.Tensor) -> np.ndarray:
-        """images: (N, H, W, 3) uint8 -> (N, D) float32 CLS embeddings before the final norm."""
+        """images: (N, H, W, 3) uint8 -> (N, D) float32 embeddings before the final norm."""
         with torch.inference_mode():
             x = preprocess(images, self.image_size)
             if self._session is not None:

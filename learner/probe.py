@@ -249,7 +249,7 @@ def main(argv: list[str] | None = None) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     save_figure(out / "probe.png", results, data, test)
-    summary = {"probe": "FrankaReach goal position, ridge on frozen CLS embeddings", "config": asdict(cfg),
+    summary = {"probe": "FrankaReach goal position, ridge on frozen embeddings", "config": asdict(cfg),
                "frames": {"train": int(train.sum()), "test": int(test.sum())},
                "results": {name: {t: {k: v for k, v in r.items() if k != "pred"} for t, r in res.items()}
                            for name, res in results.items()}}

@@ -27,8 +27,14 @@ class ViTConfig:
     """Attention heads per block; embed_dim must be a multiple of it. Checkpoint shapes do not reveal it."""
     mlp_ratio: float = 4.0
     """Hidden width of each block's MLP as a multiple of embed_dim."""
+    pool: str = "cls"
+    """The embedding, before the final norm: "cls", the CLS token (MVP's), or "mean", the mean of the patch
+    tokens (the shipped CPU default's: MAE never trains its CLS token directly, and at this size it holds less
+    of the scene than random features do; see docs/DESIGN.md)."""
 
     def __post_init__(self):
+        if self.pool not in ("cls", "mean"):
+            raise ValueError(f"pool must be 'cls' or 'mean', got {self.pool!r}")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         if self.embed_dim % self.num_heads:
@@ -53,6 +59,9 @@ VIT_CONFIGS = {
     "vit_small_patch16_224": ViTConfig(image_size=224, patch_size=16, embed_dim=384, depth=12, num_heads=12),
     # CPU candidates at the 64 px wrist-camera size (docs/DESIGN.md); the default is chosen in learner.encoder.
     "vit_tiny_patch8_64": ViTConfig(image_size=64, patch_size=8, embed_dim=192, depth=12, num_heads=3),
+    # Patch 8 at half depth: patch 16's 4x4 grid is too coarse to place a reach goal, and 6 blocks of 65 tokens
+    # cost a frame little more than 12 blocks of 17 (ONNX int8, one thread: 2.3 against 1.8 ms; depth 12: 4.3).
+    "vit_tiny_d6_patch8_64": ViTConfig(image_size=64, patch_size=8, embed_dim=192, depth=6, num_heads=3, pool="mean"),
     "vit_tiny_patch16_64": ViTConfig(image_size=64, patch_size=16, embed_dim=192, depth=12, num_heads=3),
     "vit_small_patch16_64": ViTConfig(image_size=64, patch_size=16, embed_dim=384, depth=12, num_heads=12),
 }
@@ -205,5 +214,7 @@ class VisionTransformer(nn.Module):
         return self.forward_blocks(tokens)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (N, 3, H, W) normalised images -> CLS token before the final norm (N, D), as MVP's extract_feat."""
-        return self.forward_features(x)[:, 0]
+        """x: (N, 3, H, W) normalised images -> the embedding before the final norm (N, D): the CLS token, as
+        MVP's extract_feat, or the patch tokens' mean (config.pool)."""
+        tokens = self.forward_features(x)
+        return tokens[:, 0] if self.config.pool == "cls" else tokens[:, 1:].mean(dim=1)

@@ -179,5 +179,6 @@ def test_shipped_default_and_its_manifest(frames):
     assert (PRETRAINED_DIR / "encoder.safetensors").stat().st_size <= 25 * 2**20
     enc = load_encoder("default", precision="fp32")
     assert enc.config == VIT_CONFIGS[DEFAULT_CONFIG] and enc.embed_dim == 192 and enc.image_size == 64
+    assert enc.config.pool == "mean"  # its CLS token is weaker than random features (docs/DESIGN.md)
     trained, random = enc.encode(frames), load_encoder("random", precision="fp32").encode(frames)
     assert np.isfinite(trained).all() and cosine(trained, random).max() < 0.99

@@ -1,4 +1,6 @@
 """learner.vit against an independent implementation (transformers' ViTModel) and MAE's position embeddings."""
+import dataclasses
+
 import pytest
 import torch
 
@@ -55,6 +57,10 @@ def test_matches_transformers_vit():
     torch.testing.assert_close(tokens, out.hidden_states[-1], atol=1e-5, rtol=1e-4)  # before the final norm
     torch.testing.assert_close(ours.norm(tokens), out.last_hidden_state, atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(cls, out.hidden_states[-1][:, 0], atol=1e-5, rtol=1e-4)
+    mean_pooled = VisionTransformer(dataclasses.replace(SMALL, pool="mean")).eval()
+    mean_pooled.load_state_dict(ours.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(mean_pooled(x), out.hidden_states[-1][:, 1:].mean(dim=1), atol=1e-5, rtol=1e-4)
 
 
 def test_sincos_matches_mae_layout():
@@ -84,5 +90,7 @@ def test_bad_configs_and_inputs_are_refused():
         ViTConfig(image_size=60, patch_size=8)
     with pytest.raises(ValueError, match="num_heads"):
         ViTConfig(embed_dim=192, num_heads=5)
+    with pytest.raises(ValueError, match="pool"):
+        ViTConfig(pool="max")
     with pytest.raises(ValueError, match="32x32"):
         VisionTransformer(SMALL)(torch.zeros(1, 3, 64, 64))
