@@ -14,7 +14,7 @@ import torch
 from learner.mae import MAEConfig, MaskedAutoencoderViT
 from learner.pretrain import param_groups
 
-CANDIDATES = "vit_tiny_patch16_64,vit_tiny_patch8_64,vit_small_patch16_64"
+CANDIDATES = "vit_tiny_d6_patch8_64,vit_tiny_patch16_64,vit_tiny_patch8_64,vit_small_patch16_64"
 
 
 def train_step_seconds(config: MAEConfig, batch: int, steps: int) -> float:

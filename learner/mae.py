@@ -15,13 +15,14 @@ from learner.vit import VIT_CONFIGS, Block, VisionTransformer, init_weights, sin
 class MAEConfig:
     """An MAE: its encoder (a named ViT configuration) and its decoder."""
 
-    encoder: str = "vit_tiny_patch16_64"
-    """Name of the encoder's configuration in learner.vit.VIT_CONFIGS."""
-    decoder_embed_dim: int = 192
-    """Decoder token width (MVP-style light decoder; MAE's original is 512)."""
+    encoder: str = "vit_tiny_d6_patch8_64"
+    """Name of the encoder's configuration in learner.vit.VIT_CONFIGS (default: the shipped CPU default's)."""
+    decoder_embed_dim: int = 128
+    """Decoder token width (a light decoder; MAE's original is 512). 128 trains the CPU default 1.5x faster than
+    192 here (bench/mae_speed.py)."""
     decoder_depth: int = 4
     """Decoder blocks (MAE's original: 8)."""
-    decoder_num_heads: int = 3
+    decoder_num_heads: int = 4
     """Decoder attention heads."""
     mask_ratio: float = 0.75
     """Fraction of patches removed per image."""
