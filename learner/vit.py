@@ -30,7 +30,7 @@ class ViTConfig:
     pool: str = "cls"
     """The embedding, before the final norm: "cls", the CLS token (MVP's), or "mean", the mean of the patch
     tokens (the shipped CPU default's: MAE never trains its CLS token directly, and at this size it holds less
-    of the scene than random features do; see docs/DESIGN.md)."""
+    of the Reach goal than random features do; see docs/DESIGN.md)."""
 
     def __post_init__(self):
         if self.pool not in ("cls", "mean"):
