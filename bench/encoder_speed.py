@@ -76,12 +76,12 @@ def main() -> None:
                     started = time.perf_counter()
                     enc.encode(images[:batch])  # a compiled runtime compiles this batch size here
                     first_call_s = time.perf_counter() - started
-                    s, peak, fraction = interleaved(lambda: enc.encode(images[:batch]),
-                                                    forward_flops(config) * batch, dtype, 2 * args.seconds)
+                    flop = forward_flops(config) * batch
+                    s, peak, fraction = interleaved(lambda: enc.encode(images[:batch]), flop, dtype, 2 * args.seconds)
                     peaks_seen[precision].append(peak)
                     results.append({"config": name, "runtime": runtime, "precision": precision, "batch": batch,
                                     "images_per_s": round(batch / s, 1),
-                                    "gflop_per_s": round(forward_flops(config) * batch / s / 1e9, 1),
+                                    "gflop_per_s": round(flop / s / 1e9, 1),
                                     "peak_gflop_per_s": round(peak, 1), "fraction_of_peak": round(fraction, 3),
                                     "first_call_s": round(first_call_s, 2)})
                     print(json.dumps(results[-1]), file=sys.stderr, flush=True)

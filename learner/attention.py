@@ -4,8 +4,8 @@
 32 or 64, it runs learner/kernels/amx_attention.cpp (2.1-3.1x torch's CPU flash attention for ViT-S/16@224 here:
 bench/attention_speed.py); everything else (fp32, training, GPUs, other CPUs) goes to torch's
 scaled_dot_product_attention. The kernel is compiled with g++ on first use into the cache directory
-(PRECONTROL_CACHE, default ~/.cache/precontrol), keyed by its source's hash. Without AMX the torch path serves; without a compiler too, after one warning.
-PRECONTROL_AMX_ATTENTION=0 turns the kernel off.
+(PRECONTROL_CACHE, default ~/.cache/precontrol), keyed by its source's hash. Without AMX the torch path serves;
+without a compiler too, after one warning. PRECONTROL_AMX_ATTENTION=0 turns the kernel off.
 """
 import ctypes
 import hashlib

@@ -35,6 +35,7 @@ from learner.actor_critic import ActorCritic, ActorCriticSpec
 from learner.checkpoint import checkpoint_paths, load_policy
 from learner.encoder import (IMAGENET_MEAN, IMAGENET_STD, FrozenEncoder, center_crop_resize, config_from_dict,
                              fastest_single_frame_encoder, load_vit)
+from learner.vit import POOLS
 
 FORMAT = "precontrol-policy-bundle"
 FORMAT_VERSION = 1
@@ -166,8 +167,7 @@ def export_bundle(run_dir: str | Path, out_dir: str | Path, checkpoint: str | Pa
         "policy": {"file": POLICY_WEIGHTS, "actor_critic": asdict(actor_critic.spec), "deterministic": "policy mean"},
         "encoder": {"file": ENCODER_WEIGHTS, "vit_config": asdict(vit.config), "source": encoder_source,
                     "source_sha256": sha256_file(encoder_file) if encoder_file else None,
-                    "output": {"cls": "CLS token", "mean": "mean of the patch tokens"}[vit.config.pool]
-                    + " before the final norm (the policy holds its own trained copy of the norm)"},
+                    "output": POOLS[vit.config.pool] + " before the final norm (the policy holds its own trained copy of the norm)"},
         "training": {"train_config": train_config, "ppo_config": meta.get("ppo_config"),
                      "iteration": trainer.get("iteration"), "global_step": trainer.get("global_step")},
         "provenance": {"run_dir": str(run_dir.resolve()), "checkpoint": str(Path(stem).resolve()),

@@ -19,7 +19,7 @@ class MAEConfig:
     """Name of the encoder's configuration in learner.vit.VIT_CONFIGS (default: the shipped CPU default's)."""
     decoder_embed_dim: int = 128
     """Decoder token width (a light decoder; MAE's original is 512). 128 trains the CPU default 1.5x faster than
-    192 here (bench/mae_speed.py)."""
+    192 here (250 against 171 images/s, batch 128, 2 threads, by bench.mae_speed.train_step_seconds)."""
     decoder_depth: int = 4
     """Decoder blocks (MAE's original: 8)."""
     decoder_num_heads: int = 4

@@ -11,6 +11,10 @@ from torch import nn
 from learner.attention import bf16_cpu_inference, qkv_attention
 
 
+POOLS = {"cls": "CLS token", "mean": "mean of the patch tokens"}
+"""The embeddings a ViT can output (ViTConfig.pool), each before the final norm, with what a manifest calls them."""
+
+
 @dataclass(frozen=True)
 class ViTConfig:
     """The architecture of a ViT encoder."""
@@ -33,8 +37,8 @@ class ViTConfig:
     of the Reach goal than random features do; see docs/DESIGN.md)."""
 
     def __post_init__(self):
-        if self.pool not in ("cls", "mean"):
-            raise ValueError(f"pool must be 'cls' or 'mean', got {self.pool!r}")
+        if self.pool not in POOLS:
+            raise ValueError(f"pool must be one of {sorted(POOLS)}, got {self.pool!r}")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         if self.embed_dim % self.num_heads:
