@@ -51,6 +51,17 @@ def evaluate(env, policy: Callable[[object], np.ndarray], num_episodes: int) -> 
                       mean_return=float(np.mean(returns)), mean_length=float(np.mean(lengths)), env_steps=env_steps)
 
 
+def run_settings(checkpoint_meta: dict) -> tuple[str, str, int]:
+    """(task, encoder source, seed) of the run that wrote a checkpoint's JSON side-car: the one-process trainer
+    keeps them in its train_config, the graph's learner node in its learner_config, with the seed in ppo_config."""
+    trainer = checkpoint_meta["trainer"]
+    if "train_config" in trainer:
+        config = trainer["train_config"]
+        return config["task"], config["encoder"], config["seed"]
+    config = trainer["learner_config"]
+    return config["task"], config["encoder"], checkpoint_meta["ppo_config"]["seed"]
+
+
 def main(argv: list[str] | None = None) -> None:
     """`python -m learner.evaluate CHECKPOINT`: deterministic evaluation of a saved policy on its task."""
     import argparse
@@ -63,23 +74,22 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("checkpoint", help="checkpoint stem or file (run/checkpoints/iter_NNNNNN)")
     parser.add_argument("--episodes", type=int, default=100, help="episodes to evaluate")
     parser.add_argument("--num-envs", type=int, default=25, help="evaluation environments")
-    parser.add_argument("--num-workers", type=int, default=2, help="sim worker processes")
+    parser.add_argument("--num-workers", type=int, default=2, help="sim worker processes (1: the envs run in this process)")
     args = parser.parse_args(argv)
     policy = load_policy(args.checkpoint)
-    train_config = json.loads(checkpoint_paths(args.checkpoint)[1].read_text())["trainer"]["train_config"]
+    task, encoder_source, seed = run_settings(json.loads(checkpoint_paths(args.checkpoint)[1].read_text()))
     encoder, image_size = None, 0
     if policy.spec.obs_kind == "pixels":
         from learner.encoder import load_encoder
-        encoder = load_encoder(train_config["encoder"])
+        encoder = load_encoder(encoder_source)
         image_size = encoder.image_size
-    env = make_sim_env(train_config["task"], args.num_envs, image_size, train_config["seed"] + EVAL_SEED_OFFSET,
-                       args.num_workers)
+    env = make_sim_env(task, args.num_envs, image_size, seed + EVAL_SEED_OFFSET, args.num_workers)
     try:
         result = evaluate(env, deterministic_policy(policy, PolicyObservation(policy.spec.obs_kind, encoder)),
                           args.episodes)
     finally:
         env.close()
-    print(json.dumps({"checkpoint": args.checkpoint, "task": train_config["task"], **result.__dict__}))
+    print(json.dumps({"checkpoint": args.checkpoint, "task": task, **result.__dict__}))
 
 
 if __name__ == "__main__":

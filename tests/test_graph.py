@@ -93,6 +93,13 @@ def test_oracle_graph_trains_with_exact_pairing(tmp_path):
     assert final["episodes"] == 2 and final["env_steps"] == 240
     assert (run_dir / "checkpoints" / "iter_000005.safetensors").exists()
     assert any(p.suffix == ".mcap" for p in (run_dir / "bag").iterdir())
+    # The learner node's checkpoints evaluate offline, as the one-process trainer's do.
+    evaluated = subprocess.run([sys.executable, "-m", "learner.evaluate", str(run_dir / "checkpoints" / "iter_000005"),
+                                "--episodes", "2", "--num-envs", "2", "--num-workers", "1"],
+                               cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert evaluated.returncode == 0, evaluated.stderr
+    result = json.loads(evaluated.stdout.strip().splitlines()[-1])
+    assert result["task"] == "FrankaReach" and result["num_episodes"] == 2 and result["env_steps"] == 400
 
     for k in range(2):
         sim = diagnostics(run_dir, f"sim{k}_sim")

@@ -9,6 +9,7 @@ import torch
 from learner.actor_critic import ActorCritic, ActorCriticSpec
 from learner.checkpoint import load_policy
 from learner.encoder import load_encoder
+from learner.evaluate import main as evaluate_main
 from learner.metrics import read_metrics
 from learner.ppo import PPO, PPOConfig
 from learner.rollout import RolloutStorage
@@ -46,6 +47,10 @@ def test_trainer_runs_frankareach_and_writes_its_records(tmp_path, capsys):
     assert config["ppo"]["num_iterations"] == 2 and config["ppo"]["value_coef"] == 2.0
     policy = load_policy(run_dir / "checkpoints" / "iter_000002")
     assert policy.spec.state_dim == 27 and policy.spec.action_dim == 9
+    evaluate_main([str(run_dir / "checkpoints" / "iter_000002"), "--episodes", "2", "--num-envs", "2",
+                   "--num-workers", "1"])
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["task"] == "FrankaReach" and result["num_episodes"] == 2 and 0.0 <= result["success_rate"] <= 1.0
 
 
 def test_command_line_help_and_bad_values(capsys):
