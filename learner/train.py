@@ -161,7 +161,7 @@ def format_duration(seconds: float) -> str:
 
 def progress_line(iteration: int, num_iterations: int, global_step: int, total_steps: int, sps: float,
                   row: dict[str, float]) -> str:
-    eta = (total_steps - global_step) / sps if sps > 0 else float("inf")
+    eta = max(0, total_steps - global_step) / sps if sps > 0 else float("inf")
     return (f"[train] iter {iteration}/{num_iterations} | steps {global_step:,}/{total_steps:,} | {sps:,.0f} steps/s"
             f" | ETA {format_duration(eta)} | success {row['charts/success_rate']:.2f}"
             f" | return {row['charts/episodic_return']:.1f} | kl {row['losses/approx_kl']:.4f}")

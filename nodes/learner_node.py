@@ -11,7 +11,7 @@
   accepted samples it runs one PPO update on all of them.
 - Per update: a metrics row in <run>/metrics/metrics.jsonl and .csv (learner.metrics, the trainer's
   format), TrainingMetrics on /precontrol/metrics, a progress line; checkpoints in <run>/checkpoints.
-- After total_steps consumed samples: final checkpoint, learning_curve.png, a deterministic evaluation in
+- After num_iterations = total_steps // samples_per_update updates (or total_steps consumed samples): final checkpoint, learning_curve.png, a deterministic evaluation in
   this process (the trainer's evaluate, fresh envs) into <run>/eval.md / eval.json, then exit 0.
 - resume "auto" continues from the newest checkpoint of the run directory (a restarted learner carries
   on); versions then jump by checkpoint_every so actors never take the new weights for replays.
@@ -206,7 +206,10 @@ class LearnerNode(PrecontrolNode):
         print(progress_line(self.state["updates"], self.num_iterations, self.state["global_step"],
                             self.config.total_steps, mean_sps, row).replace("[train]", "[learner]", 1)
               + f" | version {self.state['version']} | lag {row['policy_lag/mean']:.2f}", flush=True)
-        finished = self.state["global_step"] >= self.config.total_steps
+        # The learning-rate schedule ends after num_iterations updates (total_steps // samples_per_update), as the
+        # one-process trainer's does: a remainder of the budget smaller than an update is not trained on.
+        finished = (self.state["updates"] >= self.num_iterations
+                    or self.state["global_step"] >= self.config.total_steps)
         if self.state["updates"] % self.config.checkpoint_every == 0 or finished:
             self.save()
         if finished:
