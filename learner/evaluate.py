@@ -74,7 +74,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("checkpoint", help="checkpoint stem or file (run/checkpoints/iter_NNNNNN)")
     parser.add_argument("--episodes", type=int, default=100, help="episodes to evaluate")
     parser.add_argument("--num-envs", type=int, default=25, help="evaluation environments")
-    parser.add_argument("--num-workers", type=int, default=2, help="sim worker processes (1: the envs run in this process)")
+    parser.add_argument("--num-workers", type=int, default=2,
+                        help="sim worker processes (1: the envs run in this process)")
     args = parser.parse_args(argv)
     policy = load_policy(args.checkpoint)
     task, encoder_source, seed = run_settings(json.loads(checkpoint_paths(args.checkpoint)[1].read_text()))

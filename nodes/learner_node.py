@@ -11,8 +11,9 @@
   accepted samples it runs one PPO update on all of them.
 - Per update: a metrics row in <run>/metrics/metrics.jsonl and .csv (learner.metrics, the trainer's
   format), TrainingMetrics on /precontrol/metrics, a progress line; checkpoints in <run>/checkpoints.
-- After num_iterations = total_steps // samples_per_update updates (or total_steps consumed samples): final checkpoint, learning_curve.png, a deterministic evaluation in
-  this process (the trainer's evaluate, fresh envs) into <run>/eval.md / eval.json, then exit 0.
+- After num_iterations = total_steps // samples_per_update updates (or total_steps consumed samples): final
+  checkpoint, learning_curve.png, a deterministic evaluation in this process (the trainer's evaluate, fresh
+  envs) into <run>/eval.md / eval.json, then exit 0.
 - resume "auto" continues from the newest checkpoint of the run directory (a restarted learner carries
   on); versions then jump by checkpoint_every so actors never take the new weights for replays.
 The PPO fields (learner.ppo.PPOConfig) are ROS parameters too (its seed also seeds the initial policy and the
