@@ -32,7 +32,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from learner.actor_critic import ActorCritic, ActorCriticSpec
-from learner.checkpoint import checkpoint_paths, load_policy
+from learner.checkpoint import checkpoint_paths, load_policy, run_settings
 from learner.encoder import (IMAGENET_MEAN, IMAGENET_STD, FrozenEncoder, center_crop_resize, config_from_dict,
                              fastest_single_frame_encoder, load_vit)
 from learner.vit import POOLS
@@ -139,37 +139,41 @@ def export_bundle(run_dir: str | Path, out_dir: str | Path, checkpoint: str | Pa
     if meta is None:
         raise FileNotFoundError(f"checkpoint config {json_path} does not exist")
     trainer = meta.get("trainer", {})
-    train_config = trainer.get("train_config")
-    if train_config is None:
-        raise BundleError(f"{json_path} carries no train_config: was it written by learner.train?")
+    try:
+        run = run_settings(meta)
+    except ValueError as error:
+        raise BundleError(f"{json_path}: {error}") from None
     actor_critic = load_policy(stem)
     if actor_critic.spec.obs_kind != "pixels":
         raise BundleError(f"{stem} is an {actor_critic.spec.obs_kind!r} policy: it needs simulator state that a "
                           "robot does not have; only 'pixels' policies can be bundled")
-    vit = load_vit(train_config["encoder"])
+    vit = load_vit(run.encoder)
     if vit.config.embed_dim != actor_critic.spec.embed_dim:
-        raise BundleError(f"encoder {train_config['encoder']!r} gives {vit.config.embed_dim}-d embeddings but the "
+        raise BundleError(f"encoder {run.encoder!r} gives {vit.config.embed_dim}-d embeddings but the "
                           f"policy expects {actor_critic.spec.embed_dim}")
-    layout = task_layout(train_config["task"])
+    layout = task_layout(run.task)
     if 2 * len(layout["observation"]["joint_names"]) != actor_critic.spec.proprio_dim:
-        raise BundleError(f"task {train_config['task']} has {len(layout['observation']['joint_names'])} joints but "
+        raise BundleError(f"task {run.task} has {len(layout['observation']['joint_names'])} joints but "
                           f"the policy's proprio has {actor_critic.spec.proprio_dim} values")
-    encoder_source = str(train_config["encoder"])
+    encoder_source = run.encoder
     encoder_file = None if encoder_source == "random" else (
         Path(__file__).parent / "pretrained" / "encoder.safetensors" if encoder_source == "default"
         else Path(encoder_source))
     bundle = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
-        "task": train_config["task"],
+        "task": run.task,
         **layout,
         "image": image_preprocessing(vit.config.image_size),
         "policy": {"file": POLICY_WEIGHTS, "actor_critic": asdict(actor_critic.spec), "deterministic": "policy mean"},
         "encoder": {"file": ENCODER_WEIGHTS, "vit_config": asdict(vit.config), "source": encoder_source,
                     "source_sha256": sha256_file(encoder_file) if encoder_file else None,
-                    "output": POOLS[vit.config.pool] + " before the final norm (the policy holds its own trained copy of the norm)"},
-        "training": {"train_config": train_config, "ppo_config": meta.get("ppo_config"),
-                     "iteration": trainer.get("iteration"), "global_step": trainer.get("global_step")},
+                    "output": POOLS[vit.config.pool]
+                    + " before the final norm (the policy holds its own trained copy of the norm)"},
+        # The one-process trainer counts iterations, the learner node updates: the same thing.
+        "training": {"train_config": run.config, "ppo_config": meta.get("ppo_config"),
+                     "iteration": trainer.get("iteration", trainer.get("updates")),
+                     "global_step": trainer.get("global_step")},
         "provenance": {"run_dir": str(run_dir.resolve()), "checkpoint": str(Path(stem).resolve()),
                        "checkpoint_sha256": sha256_file(tensor_path),
                        "exported": datetime.now(timezone.utc).isoformat(timespec="seconds")},
@@ -389,7 +393,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m learner.bundle", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
     export = commands.add_parser("export", help="write a bundle from a training run's checkpoint")
-    export.add_argument("--run", required=True, help="run directory of learner.train")
+    export.add_argument("--run", required=True,
+                        help="run directory of learner.train or of the graph (deploy.supervisor)")
     export.add_argument("--out", required=True, help="new bundle directory")
     export.add_argument("--checkpoint", default="", help="checkpoint stem; default: the run's newest")
     verify = commands.add_parser("verify", help="verify a bundle's hashes and print its summary")

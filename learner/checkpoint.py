@@ -7,7 +7,7 @@ JSON: the format tag, the ActorCriticSpec, the PPOConfig, the PPO schedule posit
 param_groups without the parameters, and a free `trainer` dict (step counter, seeds, ...) of the caller.
 """
 import json
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
@@ -52,6 +52,32 @@ def save_checkpoint(stem: str | Path, ppo: PPO, trainer_state: dict) -> None:
     Path(str(json_path) + ".tmp").write_text(json_text)
     Path(str(tensor_path) + ".tmp").replace(tensor_path)
     Path(str(json_path) + ".tmp").replace(json_path)
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """The task, encoder and seed of the run that wrote a checkpoint, and the configuration they come from."""
+
+    task: str
+    encoder: str
+    """learner.encoder.load_encoder source ("default", "random" or a path)."""
+    seed: int
+    config: dict
+    """The one-process trainer's train_config or the graph learner node's learner_config."""
+
+
+def run_settings(meta: dict) -> RunSettings:
+    """RunSettings from a checkpoint's JSON side-car (either trainer's): learner.train keeps all three in its
+    train_config, the learner node task and encoder in its learner_config and the seed in ppo_config."""
+    trainer = meta.get("trainer", {})
+    if "train_config" in trainer:
+        config = trainer["train_config"]
+        return RunSettings(config["task"], str(config["encoder"]), config["seed"], config)
+    if "learner_config" in trainer:
+        config = trainer["learner_config"]
+        return RunSettings(config["task"], str(config["encoder"]), meta["ppo_config"]["seed"], config)
+    raise ValueError("checkpoint carries neither a train_config (learner.train) nor a learner_config "
+                     "(nodes.learner_node)")
 
 
 def _read_meta(json_path: Path) -> dict:

@@ -51,23 +51,12 @@ def evaluate(env, policy: Callable[[object], np.ndarray], num_episodes: int) -> 
                       mean_return=float(np.mean(returns)), mean_length=float(np.mean(lengths)), env_steps=env_steps)
 
 
-def run_settings(checkpoint_meta: dict) -> tuple[str, str, int]:
-    """(task, encoder source, seed) of the run that wrote a checkpoint's JSON side-car: the one-process trainer
-    keeps them in its train_config, the graph's learner node in its learner_config, with the seed in ppo_config."""
-    trainer = checkpoint_meta["trainer"]
-    if "train_config" in trainer:
-        config = trainer["train_config"]
-        return config["task"], config["encoder"], config["seed"]
-    config = trainer["learner_config"]
-    return config["task"], config["encoder"], checkpoint_meta["ppo_config"]["seed"]
-
-
 def main(argv: list[str] | None = None) -> None:
     """`python -m learner.evaluate CHECKPOINT`: deterministic evaluation of a saved policy on its task."""
     import argparse
     import json
 
-    from learner.checkpoint import checkpoint_paths, load_policy
+    from learner.checkpoint import checkpoint_paths, load_policy, run_settings
     from learner.train import EVAL_SEED_OFFSET, PolicyObservation, deterministic_policy, make_sim_env
 
     parser = argparse.ArgumentParser(prog="python -m learner.evaluate", description=main.__doc__)
@@ -78,19 +67,19 @@ def main(argv: list[str] | None = None) -> None:
                         help="sim worker processes (1: the envs run in this process)")
     args = parser.parse_args(argv)
     policy = load_policy(args.checkpoint)
-    task, encoder_source, seed = run_settings(json.loads(checkpoint_paths(args.checkpoint)[1].read_text()))
+    run = run_settings(json.loads(checkpoint_paths(args.checkpoint)[1].read_text()))
     encoder, image_size = None, 0
     if policy.spec.obs_kind == "pixels":
         from learner.encoder import load_encoder
-        encoder = load_encoder(encoder_source)
+        encoder = load_encoder(run.encoder)
         image_size = encoder.image_size
-    env = make_sim_env(task, args.num_envs, image_size, seed + EVAL_SEED_OFFSET, args.num_workers)
+    env = make_sim_env(run.task, args.num_envs, image_size, run.seed + EVAL_SEED_OFFSET, args.num_workers)
     try:
         result = evaluate(env, deterministic_policy(policy, PolicyObservation(policy.spec.obs_kind, encoder)),
                           args.episodes)
     finally:
         env.close()
-    print(json.dumps({"checkpoint": args.checkpoint, "task": task, **result.__dict__}))
+    print(json.dumps({"checkpoint": args.checkpoint, "task": run.task, **result.__dict__}))
 
 
 if __name__ == "__main__":

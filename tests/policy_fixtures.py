@@ -16,10 +16,10 @@ FRANKA_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8)) + ("panda_finger_j
 
 
 def make_run(run_dir: Path, action_bias: list[float] | None = None, iteration: int = 3,
-             encoder_source: str = "random") -> Path:
+             encoder_source: str = "random", graph: bool = False) -> Path:
     """A run directory with one checkpoint (iter_<iteration>). action_bias (9,): added to the actor head's bias,
     so the policy mean saturates there (a policy that pushes joints against their limits). encoder_source: as
-    TrainConfig.encoder."""
+    TrainConfig.encoder. graph: the checkpoint's trainer state as the graph's learner node writes it."""
     encoder = load_encoder(encoder_source, precision="fp32", device="cpu")
     torch.manual_seed(0)
     actor_critic = ActorCritic(ActorCriticSpec("pixels", len(FRANKA_JOINTS), embed_dim=encoder.embed_dim,
@@ -32,6 +32,11 @@ def make_run(run_dir: Path, action_bias: list[float] | None = None, iteration: i
                       total_steps=32 * iteration, run_dir=str(run_dir))
     ppo = PPO(actor_critic, PPOConfig(num_iterations=iteration))
     state = {"global_step": 32 * iteration, "iteration": iteration, "train_seconds": 1.0, "train_config": asdict(cfg)}
+    if graph:
+        from nodes.learner_node import LearnerNodeConfig  # rclpy: only where a test asks for it
+        learner = LearnerNodeConfig(encoder=encoder_source, total_steps=32 * iteration, samples_per_update=32)
+        state = {"global_step": 32 * iteration, "version": iteration, "updates": iteration, "train_seconds": 1.0,
+                 "learner_config": asdict(learner)}
     save_checkpoint(run_dir / "checkpoints" / f"iter_{iteration:06d}", ppo, state)
     return run_dir
 

@@ -118,6 +118,22 @@ def test_export_refuses_oracle_policies_and_non_empty_targets(bundle_dir, tmp_pa
         export_bundle(Path(bundle_dir.parent / "run"), bundle_dir)
 
 
+def test_export_from_a_graph_learner_checkpoint(tmp_path):
+    bundle = load_bundle(export_bundle(make_run(tmp_path / "run", iteration=4, graph=True), tmp_path / "bundle"),
+                         precision="fp32", device="cpu")
+    assert bundle.meta["task"] == "FrankaReach" and bundle.meta["encoder"]["source"] == "random"
+    assert bundle.meta["training"]["iteration"] == 4 and bundle.meta["training"]["global_step"] == 128
+    assert bundle.meta["training"]["train_config"]["samples_per_update"] == 32
+
+
+def test_export_refuses_a_checkpoint_without_its_run_configuration(tmp_path):
+    run = tmp_path / "run"
+    ppo = PPO(ActorCritic(ActorCriticSpec("pixels", 9, embed_dim=192, proprio_dim=18)), PPOConfig())
+    save_checkpoint(run / "checkpoints" / "iter_000001", ppo, {"iteration": 1, "global_step": 1})
+    with pytest.raises(BundleError, match="neither a train_config .* nor a learner_config"):
+        export_bundle(run, tmp_path / "out")
+
+
 def test_command_line_export_and_verify(tmp_path):
     run = make_run(tmp_path / "run", iteration=2)
     make_run(tmp_path / "run", iteration=5)  # the newest checkpoint is the one exported

@@ -99,7 +99,9 @@ def test_oracle_graph_trains_with_exact_pairing(tmp_path):
                                cwd=REPO, capture_output=True, text=True, timeout=120)
     assert evaluated.returncode == 0, evaluated.stderr
     result = json.loads(evaluated.stdout.strip().splitlines()[-1])
-    assert result["task"] == "FrankaReach" and result["num_episodes"] == 2 and result["env_steps"] == 400
+    # 2 envs x one episode each: at most 200 steps apiece, fewer when an arm contact ends one early.
+    assert result["task"] == "FrankaReach" and result["num_episodes"] == 2 and 0 < result["env_steps"] <= 400
+    assert 0.0 <= result["success_rate"] <= 1.0
 
     for k in range(2):
         sim = diagnostics(run_dir, f"sim{k}_sim")
