@@ -6,7 +6,6 @@ with a fixed-seed random init (MVP's control baseline); a path loads an MVP chec
 safetensors ViT state dict in the same timm layout.
 """
 import json
-import tempfile
 import time
 import warnings
 from collections.abc import Callable
@@ -17,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file
 
+from learner.onnx_vit import export_onnx, onnx_session
 from learner.vit import VIT_CONFIGS, ViTConfig, VisionTransformer
 
 DEFAULT_CONFIG = "vit_tiny_d6_patch8_64"
@@ -28,7 +28,7 @@ RANDOM_SEED = 0
 RUNTIMES = ("torch", "torch-compile", "onnxruntime", "onnxruntime-int8")
 INT8_TOLERANCE = 0.02
 """Largest median relative error of int8 embeddings against fp32 at which fastest_single_frame_encoder picks
-the int8 runtime (on this machine int8 errs by 0.45%, bf16 by 0.5%)."""
+the int8 runtime (on simulator frames int8 errs by 0.8%, at most 1.1%; bf16 by 0.5%)."""
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 # Keys that MVP/MAE/timm checkpoints may carry besides the encoder: decoders and classification heads.
@@ -57,17 +57,22 @@ def center_crop_resize(x: torch.Tensor, size: int) -> torch.Tensor:
     return x
 
 
-def preprocess(images: np.ndarray | torch.Tensor, size: int) -> torch.Tensor:
-    """images: (N, H, W, 3) uint8 -> (N, 3, size, size) float32, centre-cropped, resized, ImageNet-normalised."""
+def crop_resize_uint8(images: np.ndarray | torch.Tensor, size: int) -> torch.Tensor:
+    """images: (N, H, W, 3) uint8 -> (N, 3, size, size) uint8 (a channels-last view when H = W = size), centre-
+    cropped and resized."""
     images = torch.as_tensor(images)
     if images.dtype != torch.uint8 or images.ndim != 4 or images.shape[-1] != 3:
         raise ValueError(f"expected images (N, H, W, 3) uint8, got {tuple(images.shape)} {images.dtype}")
     # Resized while still uint8: torch's integer kernel on the channels-last view is ~8x faster than the float
     # one for a 640x480 frame (0.2 against 1.7 ms here), and rounds only what any camera pipeline rounds.
-    x = center_crop_resize(images.permute(0, 3, 1, 2), size)
+    return center_crop_resize(images.permute(0, 3, 1, 2), size)
+
+
+def preprocess(images: np.ndarray | torch.Tensor, size: int) -> torch.Tensor:
+    """images: (N, H, W, 3) uint8 -> (N, 3, size, size) float32, centre-cropped, resized, ImageNet-normalised."""
     # normalize(x / 255) as one multiply-add straight from uint8: half the time of the three passes (3 against 7
     # ms for 16 frames of 224 px here), equal to within 5e-7.
-    return torch.addcmul(_PIXEL_SHIFT, x, _PIXEL_SCALE)
+    return torch.addcmul(_PIXEL_SHIFT, crop_resize_uint8(images, size), _PIXEL_SCALE)
 
 
 def default_dtype(device: torch.device) -> torch.dtype:
@@ -83,18 +88,19 @@ class FrozenEncoder:
     """A ViT in eval mode with frozen weights; encode() runs it under inference_mode.
 
     precision: "auto" (bf16 where native, see default_dtype), "fp32" or "bf16".
-    runtime: "torch", or "onnxruntime": the ViT exported to ONNX (in memory, when built: seconds) and run by ONNX
-    Runtime on CPU in fp32, `threads` threads. That is 2-3x faster than torch for one image at a time (the policy
-    node: per-op overheads dominate), and slower for batches, where torch's bf16 matmuls win.
-    "onnxruntime-int8": the same with weights quantised to int8 and activations quantised per call (ONNX
-    Runtime's dynamic quantisation): a quarter of the weight bytes, about 2x fp32's speed for one frame here,
-    and embeddings within about 0.5% of fp32's, as close as bf16's.
+    runtime: "torch", or "onnxruntime": the ViT as an ONNX graph of one frame, preprocessing inside
+    (learner.onnx_vit; built in memory: seconds), run by ONNX Runtime on CPU in fp32, `threads` threads, one
+    frame per run. That is 2-3x faster than torch for one image at a time (the policy node: per-op overheads
+    dominate), and slower for batches, where torch's bf16 matmuls win.
+    "onnxruntime-int8": the same with the blocks' weights quantised to int8 and activations quantised per call
+    (ONNX Runtime's dynamic quantisation): a quarter of the weight bytes, about 2x fp32's speed for one frame
+    here, and embeddings within about 1% of fp32's.
     "torch-compile": torch with the ViT compiled by inductor, weights frozen into the graph. For ViT-S/16@224
     batches that is 1.1-1.6x torch's speed here (attention is then most of what remains); for the CPU default
     it gains nothing. Batches are padded to a power of two (at most max_batch), and each such size compiles on
     its first call (or in warm_up), 10-20 s here: a runtime for long-running batch work, not for start-up.
-    onnx_model: for the onnxruntime runtimes, `vit` already exported by export_onnx (the export takes seconds:
-    fastest_single_frame_encoder makes one for both); None exports it here.
+    onnx_model: for the onnxruntime runtimes, `vit` already exported by onnx_vit_model (the export takes
+    seconds: fastest_single_frame_encoder makes one for both); None exports it here.
     """
 
     def __init__(self, vit: VisionTransformer, precision: str = "auto", device: str | torch.device | None = None,
@@ -124,7 +130,7 @@ class FrozenEncoder:
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
             self._compiled = torch.compile(self.vit, dynamic=False)
         if onnx:
-            model = onnx_model if onnx_model is not None else export_onnx(self.vit)
+            model = onnx_model if onnx_model is not None else onnx_vit_model(self.vit)
             self._session = onnx_session(model, threads, int8=runtime == "onnxruntime-int8")
 
     @property
@@ -142,9 +148,11 @@ class FrozenEncoder:
     def encode(self, images: np.ndarray | torch.Tensor) -> np.ndarray:
         """images: (N, H, W, 3) uint8 -> (N, D) float32 embeddings before the final norm."""
         with torch.inference_mode():
+            if self._session is not None:  # a graph of one uint8 frame, channels last
+                pixels = crop_resize_uint8(images, self.image_size).permute(0, 2, 3, 1).contiguous().numpy()
+                out = [self._session.run(None, {"images": frame[None]})[0] for frame in pixels]
+                return np.concatenate(out) if out else np.zeros((0, self.embed_dim), np.float32)
             x = preprocess(images, self.image_size)
-            if self._session is not None:
-                return self._session.run(None, {"images": x.numpy()})[0]
             out = [self._forward(chunk.to(device=self.device, dtype=self.dtype)).float().cpu()
                    for chunk in x.split(self.max_batch)]
         return torch.cat(out).numpy() if out else np.zeros((0, self.embed_dim), np.float32)
@@ -172,6 +180,12 @@ class FrozenEncoder:
             return self._compiled(F.pad(x, (0, 0, 0, 0, 0, 0, 0, padded - len(x))))[:len(x)]
 
 
+def onnx_vit_model(vit: VisionTransformer):
+    """vit (fp32, CPU) as the ONNX graph of the onnxruntime runtimes: one uint8 frame in, this module's
+    preprocessing inside (learner.onnx_vit.export_onnx)."""
+    return export_onnx(vit, IMAGENET_MEAN, IMAGENET_STD)
+
+
 def fastest_single_frame_encoder(make_vit: Callable[[], VisionTransformer], precision: str = "auto",
                                  device: str | torch.device | None = None, threads: int = 1,
                                  trials: int = 30) -> tuple[FrozenEncoder, dict[str, float]]:
@@ -183,7 +197,7 @@ def fastest_single_frame_encoder(make_vit: Callable[[], VisionTransformer], prec
     candidates = [FrozenEncoder(make_vit(), precision, device, runtime="torch")]
     if candidates[0].device.type == "cpu":
         try:
-            model = export_onnx(make_vit().eval())
+            model = onnx_vit_model(make_vit().eval())
         except Exception as error:  # an op the exporter does not know: torch it is
             warnings.warn(f"no onnxruntime encoder ({type(error).__name__}: {str(error)[:300]})", stacklevel=2)
             model = None
@@ -216,48 +230,6 @@ def fastest_single_frame_encoder(make_vit: Callable[[], VisionTransformer], prec
             times[c.runtime].append(1e3 * (time.perf_counter() - started))
     medians = {runtime: float(np.median(t[trials // 3:])) for runtime, t in times.items()}  # after warm-up
     return min(candidates, key=lambda c: medians[c.runtime]), medians
-
-
-def export_onnx(vit: VisionTransformer):
-    """`vit` (fp32, CPU, eval) exported to ONNX in memory (a ModelProto): images (N, 3, S, S) -> (N, D)."""
-    size = vit.config.image_size
-    with warnings.catch_warnings():  # the exporter's notes on its own internals, not about this model
-        warnings.simplefilter("ignore")
-        program = torch.onnx.export(vit, (torch.zeros(2, 3, size, size),), dynamo=True, verbose=False,
-                                    input_names=["images"], output_names=["embeddings"],
-                                    dynamic_shapes={"x": {0: torch.export.Dim("batch")}})
-    return program.model_proto
-
-
-def onnx_session(model, threads: int, int8: bool = False):
-    """An ONNX Runtime session (CPU) of an export_onnx model; with int8=True, of its dynamically quantised copy."""
-    import onnxruntime  # imported here: only these runtimes need it, and it loads in about a second
-
-    options = onnxruntime.SessionOptions()
-    options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
-    # Idle pool threads must sleep, not spin: this machine's cores are shared with the rest of the node.
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    serialized = quantized_int8(model) if int8 else model.SerializeToString()
-    return onnxruntime.InferenceSession(serialized, options, providers=["CPUExecutionProvider"])
-
-
-def quantized_int8(model) -> bytes:
-    """An ONNX model (ModelProto) with int8 weights for its matrix products (ONNX Runtime's dynamic quantisation:
-    activations are quantised per call), serialised."""
-    import logging
-
-    from onnxruntime.quantization import QuantType, quantize_dynamic
-
-    with tempfile.TemporaryDirectory() as folder:  # the quantiser writes only to files
-        path = Path(folder) / "int8.onnx"
-        quantizer_log = logging.getLogger()
-        level = quantizer_log.level
-        quantizer_log.setLevel(logging.ERROR)  # its advice to pre-process models for static quantisation
-        try:
-            quantize_dynamic(model, path, weight_type=QuantType.QInt8)
-        finally:
-            quantizer_log.setLevel(level)
-        return path.read_bytes()
 
 
 def config_from_dict(d: dict) -> ViTConfig:

@@ -1,0 +1,147 @@
+"""The ViT as an ONNX graph for ONNX Runtime, the CPU runtimes for one camera frame at a time (learner.encoder's
+"onnxruntime" and "onnxruntime-int8"): one uint8 frame at the encoder's size in, the ViT's embedding out.
+
+A frame of the CPU default is small enough that ONNX Runtime's cost per node counts, so the graph is written
+here node by node from the ViT's weights, with ONNX Runtime's fused transformer ops, instead of exported from
+torch. For the CPU default that is 59 nodes instead of torch.onnx's 239, built in 0.05 s instead of 3 s; in
+int8, 10-15% less time a frame at a camera's pace (3.3-3.9 against 3.7-4.6 ms, a frame every 16 ms, here;
+back to back both take about the same), and embeddings of simulator frames within 0.8% of fp32's instead of
+1.2%:
+- the ImageNet normalisation is folded into the patch projection, one fp32 product over the uint8 pixels'
+  patches (not a convolution, which took ONNX Runtime's int8 path 8% of the frame); it stays fp32 in the int8
+  model, where the raw 0-255 inputs would cost accuracy;
+- each block's attention is one com.microsoft.Attention (qkv projection, heads, softmax; QAttention once
+  quantised), and each residual add is fused with the LayerNorm that follows it (SkipLayerNormalization);
+- the batch is one frame, so every shape is a constant.
+"""
+import logging
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+from onnx import TensorProto, helper, numpy_helper
+
+from learner.vit import VisionTransformer
+
+PATCH_WEIGHT = "patch_weight"
+"""Initializer name of the fp32 patch projection, which int8 quantisation leaves alone."""
+LAYER_NORM_EPS = 1e-6
+"""learner.vit's LayerNorm eps (MAE's)."""
+
+
+class _GraphBuilder:
+    """Nodes and initializers of one graph, each node named after its output."""
+
+    def __init__(self):
+        self.nodes: list[onnx.NodeProto] = []
+        self.initializers: list[onnx.TensorProto] = []
+
+    def constant(self, name: str, value: torch.Tensor | np.ndarray) -> str:
+        array = value.detach().float().numpy() if isinstance(value, torch.Tensor) else value
+        self.initializers.append(numpy_helper.from_array(np.array(array, order="C"), name))  # 0-d stays 0-d
+        return name
+
+    def node(self, op: str, inputs: list[str], output: str, domain: str = "", **attributes) -> str:
+        self.nodes.append(helper.make_node(op, inputs, [output], name=output, domain=domain, **attributes))
+        return output
+
+    def skip_layer_norm(self, x: str, residual: str, norm: torch.nn.LayerNorm, x_bias: torch.Tensor,
+                        name: str) -> tuple[str, str]:
+        """norm(x + x_bias + residual) and that sum (the new residual stream), in one node."""
+        inputs = [x, residual, self.constant(f"{name}.weight", norm.weight), self.constant(f"{name}.bias", norm.bias),
+                  self.constant(f"{name}.x_bias", x_bias)]
+        outputs = [name, "", "", f"{name}.sum"]  # the mean and inverse deviation are not needed
+        self.nodes.append(helper.make_node("SkipLayerNormalization", inputs, outputs, name=name,
+                                           domain="com.microsoft", epsilon=LAYER_NORM_EPS))
+        return name, f"{name}.sum"
+
+
+def export_onnx(vit: VisionTransformer, mean: tuple[float, ...], std: tuple[float, ...]) -> onnx.ModelProto:
+    """`vit` (fp32) as an ONNX model: "images" (1, S, S, 3) uint8 RGB -> "embeddings" (1, D) float32, equal to
+    vit(normalize(images / 255, mean, std)) (channels first) to fp32 rounding."""
+    c = vit.config
+    p, d, g = c.patch_size, c.embed_dim, c.grid_size
+    b = _GraphBuilder()
+    scale = 1 / (255 * torch.tensor(std))  # normalize(x / 255) = x * scale + shift, per channel
+    shift = -torch.tensor(mean) / torch.tensor(std)
+    w, bias = vit.patch_embed.proj.weight.detach(), vit.patch_embed.proj.bias.detach()  # (D, 3, p, p), (D,)
+    folded = (w * scale[None, :, None, None]).permute(0, 2, 3, 1).reshape(d, p * p * 3)  # columns: (y, x, c)
+    pos = vit.pos_embed.detach()[0]  # (1 + L, D)
+
+    x = b.node("Cast", ["images"], "pixels", to=TensorProto.FLOAT)
+    x = b.node("Reshape", [x, b.constant("grid_shape", np.array([1, g, p, g, p, 3], np.int64))], "grid")
+    x = b.node("Transpose", [x], "patch_grid", perm=[0, 1, 3, 2, 4, 5])
+    x = b.node("Reshape", [x, b.constant("patches_shape", np.array([1, g * g, p * p * 3], np.int64))], "patches")
+    x = b.node("MatMul", [x, b.constant(PATCH_WEIGHT, folded.t())], "patch_projection")
+    # The conv's bias, the shift's share of the projection and the positions: one (L, D) addend.
+    addend = bias + (w * shift[None, :, None, None]).sum((1, 2, 3)) + pos[1:]
+    x = b.node("Add", [x, b.constant("patch_addend", addend)], "patch_tokens")
+    x = b.node("Concat", [b.constant("cls", (vit.cls_token.detach()[0] + pos[:1])[None]), x], "tokens", axis=1)
+
+    normed = b.node("LayerNormalization", [x, b.constant("blocks.0.norm1.weight", vit.blocks[0].norm1.weight),
+                                           b.constant("blocks.0.norm1.bias", vit.blocks[0].norm1.bias)],
+                    "blocks.0.norm1", epsilon=LAYER_NORM_EPS, axis=-1)
+    for i, block in enumerate(vit.blocks):
+        name = f"blocks.{i}"
+        a = b.node("Attention", [normed, b.constant(f"{name}.attn.qkv.weight", block.attn.qkv.weight.t()),
+                                 b.constant(f"{name}.attn.qkv.bias", block.attn.qkv.bias)],
+                   f"{name}.attn", domain="com.microsoft", num_heads=block.attn.num_heads)
+        a = b.node("MatMul", [a, b.constant(f"{name}.attn.proj.weight", block.attn.proj.weight.t())], f"{name}.proj")
+        normed, x = b.skip_layer_norm(a, x, block.norm2, block.attn.proj.bias, f"{name}.norm2")
+        m = b.node("MatMul", [normed, b.constant(f"{name}.mlp.fc1.weight", block.mlp.fc1.weight.t())], f"{name}.fc1")
+        m = b.node("Add", [m, b.constant(f"{name}.mlp.fc1.bias", block.mlp.fc1.bias)], f"{name}.fc1.biased")
+        m = b.node("Gelu", [m], f"{name}.gelu", domain="com.microsoft")
+        m = b.node("MatMul", [m, b.constant(f"{name}.mlp.fc2.weight", block.mlp.fc2.weight.t())], f"{name}.fc2")
+        if i + 1 < len(vit.blocks):  # the next block's norm1 over this residual sum
+            normed, x = b.skip_layer_norm(m, x, vit.blocks[i + 1].norm1, block.mlp.fc2.bias, f"blocks.{i + 1}.norm1")
+        else:
+            m = b.node("Add", [m, b.constant(f"{name}.mlp.fc2.bias", block.mlp.fc2.bias)], f"{name}.fc2.biased")
+            x = b.node("Add", [m, x], "tokens_out")
+    if c.pool == "cls":
+        b.node("Gather", [x, b.constant("cls_index", np.array(0, np.int64))], "embeddings", axis=1)
+    else:
+        x = b.node("Slice", [x, b.constant("patch_start", np.array([1], np.int64)),
+                             b.constant("patch_end", np.array([1 + g * g], np.int64)),
+                             b.constant("token_axis", np.array([1], np.int64))], "patch_tokens_out")
+        b.node("ReduceMean", [x, b.constant("mean_axes", np.array([1], np.int64))], "embeddings", keepdims=0)
+    graph = helper.make_graph(
+        b.nodes, "vit", [helper.make_tensor_value_info("images", TensorProto.UINT8, [1, c.image_size, c.image_size, 3])],
+        [helper.make_tensor_value_info("embeddings", TensorProto.FLOAT, [1, d])], b.initializers)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18), helper.make_opsetid("com.microsoft", 1)])
+    model.ir_version = 9  # what this ONNX Runtime reads
+    onnx.checker.check_model(model)
+    return model
+
+
+def quantized_int8(model: onnx.ModelProto) -> bytes:
+    """An export_onnx model with int8 weights for its blocks' products and attention (ONNX Runtime's dynamic
+    quantisation: activations are quantised per call), serialised. The patch projection stays fp32."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    patch_nodes = [node.name for node in model.graph.node if PATCH_WEIGHT in node.input]
+    with tempfile.TemporaryDirectory() as folder:  # the quantiser writes only to files
+        path = Path(folder) / "int8.onnx"
+        quantizer_log = logging.getLogger()
+        level = quantizer_log.level
+        quantizer_log.setLevel(logging.ERROR)  # its advice to pre-process models for static quantisation
+        try:
+            # DefaultTensorType: ONNX's shape inference does not type com.microsoft ops' outputs.
+            quantize_dynamic(model, path, weight_type=QuantType.QInt8, nodes_to_exclude=patch_nodes,
+                             extra_options={"DefaultTensorType": TensorProto.FLOAT})
+        finally:
+            quantizer_log.setLevel(level)
+        return path.read_bytes()
+
+
+def onnx_session(model: onnx.ModelProto, threads: int, int8: bool = False):
+    """An ONNX Runtime session (CPU) of an export_onnx model; with int8=True, of its quantized_int8 copy."""
+    import onnxruntime  # imported here: only these runtimes need it, and it loads in about a second
+
+    options = onnxruntime.SessionOptions()
+    options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+    # Idle pool threads must sleep, not spin: this machine's cores are shared with the rest of the node.
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    serialized = quantized_int8(model) if int8 else model.SerializeToString()
+    return onnxruntime.InferenceSession(serialized, options, providers=["CPUExecutionProvider"])
