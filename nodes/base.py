@@ -81,9 +81,10 @@ class PrecontrolNode(Node):
                     f"{type(error).__name__}: {error}", throttle_duration_sec=1.0)
         return guarded_callback
 
-    def subscribe(self, msg_type, topic: str, callback: Callable[[Any], None], qos: QoSProfile):
+    def subscribe(self, msg_type, topic: str, callback: Callable[[Any], None], qos: QoSProfile, raw: bool = False):
+        """A guarded subscription; raw=True: callback gets the message's serialised bytes."""
         return self.create_subscription(msg_type, topic, self.guarded(callback, self.resolve_topic_name(topic)),
-                                        qos)
+                                        qos, raw=raw)
 
 
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters

@@ -33,7 +33,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from learner.bundle import load_bundle
-from msgs_py.image import image_to_numpy
+from msgs_py.image import image_from_cdr, image_to_numpy
 from msgs_py.joints import joint_arrays
 from nodes.base import PrecontrolNode, run_node
 from nodes.frame_encoder import Embedded, EncoderWorker
@@ -200,7 +200,9 @@ class PolicyNode(PrecontrolNode):
             message_type, cfg.shadow_topic if cfg.dry_run else cfg.command_topic, RELIABLE)
         self.status_publisher = self.create_publisher(String, "~/status", RELIABLE)
         self.trace_publisher = self.create_publisher(String, "~/trace", QoSProfile(depth=100)) if cfg.trace else None
-        self.subscribe(Image, cfg.image_topic, self.on_image, qos_profile_sensor_data)
+        # Raw: frames are read in place from their bytes (msgs_py.image.image_from_cdr), half the time of rclpy's
+        # conversion for a 640x480 frame.
+        self.subscribe(Image, cfg.image_topic, self.on_image, qos_profile_sensor_data, raw=True)
         self.subscribe(JointState, cfg.joint_states_topic, self.on_joint_state, qos_profile_sensor_data)
         self.subscribe(Bool, cfg.estop_topic, self.on_estop, ESTOP_QOS)
         self.estop_topic = self.resolve_topic_name(cfg.estop_topic)
@@ -244,7 +246,8 @@ class PolicyNode(PrecontrolNode):
 
     # ------------------------------------------------------------------------------------------ inputs
 
-    def on_image(self, msg: Image) -> None:
+    def on_image(self, data: bytes) -> None:
+        msg = image_from_cdr(data)
         if msg.encoding not in ENCODINGS:
             self.counts["rejected_images"] += 1
             self.get_logger().error(

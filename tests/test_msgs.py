@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from msgs_py.image import image_to_numpy, image_to_rgb, numpy_to_image
+from msgs_py.image import image_from_cdr, image_to_numpy, image_to_rgb, numpy_to_image
 from msgs_py.joints import joint_arrays, joint_state_msg
 from msgs_py.metrics import metrics_msg, read_metrics
 from msgs_py.rollout import Rollout, read_rollout, rollout_msg
@@ -79,6 +79,40 @@ def test_image_errors_say_why():
     msg.encoding = "16UC1"
     with pytest.raises(ValueError, match="unsupported encoding"):
         image_to_numpy(msg)
+
+
+@pytest.mark.parametrize("frame_id", ["", "cam", "camera_color_optical_frame"])  # each string padding
+def test_image_read_in_place_from_cdr_bytes(frame_id):
+    """What the policy node's raw subscription reads: rclpy's serialisation of an Image, with row padding, gives
+    the same header, encoding and pixels as rclpy's own conversion, viewed in the bytes without a copy."""
+    from rclpy.serialization import serialize_message
+    pixels = rng.integers(0, 256, (5, 7, 3), dtype=np.uint8)
+    msg = numpy_to_image(pixels, "bgr8")
+    padded = np.zeros((5, 32), dtype=np.uint8)
+    padded[:, :21] = pixels.reshape(5, 21)
+    msg.step, msg.data = 32, padded.tobytes()
+    msg.header.frame_id, msg.header.stamp.sec, msg.header.stamp.nanosec = frame_id, 1765800000, 123456789
+    data = serialize_message(msg)
+    read = image_from_cdr(data)
+    assert read.header == msg.header and (read.height, read.width, read.encoding, read.step) == (5, 7, "bgr8", 32)
+    view = image_to_numpy(read)
+    np.testing.assert_array_equal(view, pixels)
+    assert np.shares_memory(view, np.frombuffer(data, np.uint8))
+
+
+def test_image_from_cdr_refuses_malformed_bytes():
+    from rclpy.serialization import serialize_message
+    data = serialize_message(numpy_to_image(np.zeros((4, 4, 3), np.uint8)))
+    with pytest.raises(ValueError, match="truncated in data"):
+        image_from_cdr(data[:-1])
+    with pytest.raises(ValueError, match="truncated at height"):
+        image_from_cdr(data[:22])
+    with pytest.raises(ValueError, match="not a CDR-encoded message"):
+        image_from_cdr(b"\x7f" + data[1:])
+    short = numpy_to_image(np.zeros((4, 4, 3), np.uint8))
+    short.data = bytes(47)
+    with pytest.raises(ValueError, match="47 bytes"):  # well-formed CDR of an inconsistent Image
+        image_to_numpy(image_from_cdr(serialize_message(short)))
 
 
 def test_image_conversion_is_fast():
