@@ -1,6 +1,8 @@
 """Frozen-encoder forward speed: images/s at batch 1, 16, 64 for the CPU default and MVP's ViT-S/16@224, fp32 and
 bf16, eager torch and inductor-compiled ("torch-compile"), with achieved GFLOP/s as a fraction of the bf16 or
-fp32 matmul peak (2048x2048) measured in windows interleaved with the encoder's.
+fp32 matmul peak (2048x2048) measured in windows interleaved with the encoder's, and, as a bound on that
+fraction, the fraction the model's own four linear layers (qkv, proj, fc1, fc2: nearly all of its FLOPs) reach
+alone at that batch's M = batch x tokens, timed the same way (linear_fraction_of_peak).
 
     python bench/encoder_speed.py [--configs a,b] [--batches 1,16,64] [--runtimes torch,torch-compile]
         [--seconds 2] [--threads 2]
@@ -16,6 +18,7 @@ import time
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from learner.encoder import DEFAULT_CONFIG, FrozenEncoder
 from learner.vit import VIT_CONFIGS, ViTConfig, VisionTransformer
@@ -53,6 +56,27 @@ def interleaved(encode, flop: float, dtype: torch.dtype, seconds: float, repeats
     return tuple(statistics.median(column) for column in zip(*pairs))
 
 
+def linear_shapes(c: ViTConfig, batch: int) -> list[tuple[int, int, int]]:
+    """(M, K, N) of the blocks' qkv, proj, fc1 and fc2 products for a batch."""
+    m, d, hidden = batch * (c.num_patches + 1), c.embed_dim, int(c.mlp_ratio * c.embed_dim)
+    return [(m, d, 3 * d), (m, d, d), (m, d, hidden), (m, hidden, d)]
+
+
+def linear_fraction(c: ViTConfig, batch: int, dtype: torch.dtype, seconds: float) -> float:
+    """The blocks' linear layers alone (torch.nn.functional.linear at these shapes, as the ViT runs them) as a
+    fraction of the matmul peak: their FLOPs over the sum of their median times, each interleaved with the
+    peak as interleaved() does."""
+    total_flop, total_s, peaks = 0.0, 0.0, []
+    with torch.inference_mode():
+        for m, k, n in linear_shapes(c, batch):
+            x, w, b = torch.randn(m, k, dtype=dtype), torch.randn(n, k, dtype=dtype), torch.randn(n, dtype=dtype)
+            flop = 2.0 * m * k * n
+            s, peak, _ = interleaved(lambda: F.linear(x, w, b), flop, dtype, seconds / 4)
+            total_flop, total_s = total_flop + flop, total_s + s
+            peaks.append(peak)
+    return total_flop / total_s / 1e9 / statistics.median(peaks)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--configs", default=f"{DEFAULT_CONFIG},vit_small_patch16_224")
@@ -64,7 +88,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
     batches = list(map(int, args.batches.split(",")))
-    results, peaks_seen = [], {"fp32": [], "bf16": []}
+    results, peaks_seen, bounds = [], {"fp32": [], "bf16": []}, {}
     for name in args.configs.split(","):
         config = VIT_CONFIGS[name]
         images = rng.integers(0, 256, (max(batches), config.image_size, config.image_size, 3), dtype=np.uint8)
@@ -78,11 +102,14 @@ def main() -> None:
                     first_call_s = time.perf_counter() - started
                     flop = forward_flops(config) * batch
                     s, peak, fraction = interleaved(lambda: enc.encode(images[:batch]), flop, dtype, 2 * args.seconds)
+                    if (name, precision, batch) not in bounds:  # the same for every runtime
+                        bounds[name, precision, batch] = round(linear_fraction(config, batch, dtype, args.seconds), 3)
                     peaks_seen[precision].append(peak)
                     results.append({"config": name, "runtime": runtime, "precision": precision, "batch": batch,
                                     "images_per_s": round(batch / s, 1),
                                     "gflop_per_s": round(flop / s / 1e9, 1),
                                     "peak_gflop_per_s": round(peak, 1), "fraction_of_peak": round(fraction, 3),
+                                    "linear_fraction_of_peak": bounds[name, precision, batch],
                                     "first_call_s": round(first_call_s, 2)})
                     print(json.dumps(results[-1]), file=sys.stderr, flush=True)
     print(json.dumps({"bench": "encoder_speed", "threads": args.threads,
