@@ -268,7 +268,10 @@ class PolicyNode(PrecontrolNode):
             return
         self.embedded = embedded
         if self.config.min_period_fraction < 1.0:
-            self.command(from_frame=True)
+            allowed_at = self.command(from_frame=True)
+            if allowed_at is not None:  # a timer tick just went: act on this frame once the limiter allows
+                time.sleep(max(0.0, allowed_at - time.monotonic()))
+                self.command(from_frame=True)
 
     def on_joint_state(self, msg: JointState) -> None:
         try:
@@ -311,28 +314,33 @@ class PolicyNode(PrecontrolNode):
         self.act_ms.append(1e3 * (time.perf_counter() - started))
         return previous + self.bundle.action.delta(action, self.fraction / self.rate_hz)[self.command_index]
 
-    def command(self, from_frame: bool) -> None:
+    def command(self, from_frame: bool) -> float | None:
         """Command now, from a newly encoded frame (encoder thread) or the timer, if the rate limiter allows.
+        -> for a frame refused only because the previous command was less than min_period_fraction of a period
+        ago, the time.monotonic() at which it may go (the encoder thread waits for it: the timer's next tick
+        would be up to a period later); else None.
 
         A frame goes at once when min_period_fraction of a period has passed since the last command and
         FRAME_COMMAND_SPACING since the last frame's, and restarts the timer, which so falls in step with the
         camera. The timer waits, once, for a frame that is about to be ready (by the recent encoding times and
-        the camera's rhythm): its own tick would act on the previous frame, and push that frame's command past
-        the rate limiter's spacing. With
-        min_period_fraction 1, only the timer commands, a period at a time."""
+        the camera's rhythm): its own tick would act on the previous frame, and delay that frame's command by
+        the rate limiter's spacing. With min_period_fraction 1, only the timer commands, a period at a time."""
         with self.command_lock:
             minimum = self.config.min_period_fraction
             if minimum == 1.0:
                 self.fraction = 1.0
                 self.on_tick_guarded()
-                return
+                return None
             period, now = 1.0 / self.rate_hz, time.monotonic()
             elapsed = now - self.last_command_time
+            if from_frame and now - self.last_frame_command_time < FRAME_COMMAND_SPACING * period:
+                return None  # a camera faster than the rate: the timer takes this frame
             if elapsed < minimum * period:  # for the timer: a frame's command went after this tick was due
-                return
+                if not from_frame:
+                    return None
+                self.counts["frame_commands_deferred"] += 1
+                return self.last_command_time + minimum * period
             if from_frame:
-                if now - self.last_frame_command_time < FRAME_COMMAND_SPACING * period:
-                    return
                 self.last_frame_command_time = now
                 self.command_timer.reset()  # the next tick a period from now: in step with the camera
             elif elapsed < 1.5 * period and self.encoder_worker.ready_within(0.5 * period):
