@@ -13,7 +13,8 @@ reports p50 / p99 (ms) of:
   (both DDS, serialisation and each process's executor; the clocks are this machine's one wall clock).
 - embed: node-internal, the encoder thread's time per frame (crop, resize, ViT); embed_cpu: that thread's CPU
   time per frame, about what embed takes on an otherwise idle core (this machine is shared: see load_average).
-Prints one JSON line.
+The node holds the CPUs' wake-up latency at 0 us while it runs (its cpu_wakeup_latency_us, reported here);
+--param cpu_wakeup_latency_us:=-1 measures it without. Prints one JSON line.
 """
 import argparse
 import json
@@ -95,7 +96,7 @@ def measure(bundle: Path, workdir: Path, seconds: float, rate: float, precision:
             "embed_ms": status["inference_ms"]["embed"], "embed_cpu_ms": status["inference_ms"]["embed_cpu"],
             "policy_ms": status["inference_ms"]["policy"], "images_received_per_s": round(images_per_s, 1),
             "images_used_per_s": round(len(window) / seconds, 1),
-            "encoder_runtime": status["encoder_runtime"],
+            "encoder_runtime": status["encoder_runtime"], "cpu_wakeup_latency_us": status["cpu_wakeup_latency_us"],
             "rate_hz": status["rate_hz"], "commands_per_s": round(commands_per_s, 1),
             "frames_skipped": status["frames_skipped"]}
 

@@ -9,6 +9,8 @@
 import ctypes
 import ctypes.util
 import dataclasses
+import os
+import struct
 import sys
 import typing
 from collections import Counter
@@ -92,6 +94,25 @@ KEPT_FREE_BYTES = 256 * 2**20
 """Freed heap memory a node keeps for reuse instead of giving it back to the system."""
 LARGEST_HEAP_BLOCK = 64 * 2**20
 """Blocks up to this size come from the heap, not from a fresh mmap each."""
+
+
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
+"""Linux's PM QoS file for the CPUs' wake-up latency (kernel docs: power/pm_qos_interface)."""
+
+
+def hold_cpu_wakeup_latency(microseconds: int) -> int:
+    """Ask the kernel to keep every CPU's wake-up latency at most `microseconds` (0: no idle state deeper than
+    polling) for as long as the returned file descriptor stays open; closing it, or the process ending in any
+    way, ends the request. What cyclictest and real-time control set-ups do: a CPU that sleeps between camera
+    frames wakes slowly and cold. Raises OSError where the file is missing or not writable (it needs root, or a
+    udev rule granting write access)."""
+    fd = os.open(CPU_DMA_LATENCY, os.O_WRONLY)
+    try:
+        os.write(fd, struct.pack("i", microseconds))
+    except OSError:
+        os.close(fd)
+        raise
+    return fd
 
 
 def keep_freed_memory() -> None:

@@ -17,6 +17,7 @@ JSON status on `~/status` (std_msgs/String): state, input ages, inference latenc
 """
 import array
 import json
+import os
 import sys
 import threading
 import time
@@ -35,7 +36,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from learner.bundle import load_bundle
 from msgs_py.image import image_from_cdr, image_to_numpy
 from msgs_py.joints import joint_arrays
-from nodes.base import PrecontrolNode, run_node
+from nodes.base import CPU_DMA_LATENCY, PrecontrolNode, hold_cpu_wakeup_latency, run_node
 from nodes.frame_encoder import Embedded, EncoderWorker
 from nodes.safety import RUNNING, WAITING, CommandGate, SafeCommander, make_limits
 
@@ -76,7 +77,7 @@ class PolicyNodeConfig:
     min_period_fraction: float = 0.5
     """No two commands closer than this fraction of 1/rate_hz (the rate limiter). A newly encoded frame is acted
     on at once if that much of a period has passed since the last command (and 0.8 of one since the last frame
-    did so), else at the next tick; the limits scale to the time since the previous command. 1.0: commands on
+    did so), else as soon as that much has; the limits scale to the time since the previous command. 1.0: commands on
     the fixed-rate timer only, whose wait (up to a period) adds to the latency."""
     dry_run: bool = False
     """Publish only to shadow_topic, never to command_topic (no command publisher is created)."""
@@ -126,6 +127,13 @@ class PolicyNodeConfig:
     "onnxruntime-int8" (CPU, int8 weights, embeddings within 2% of fp32's or not chosen; on this project's 2-core
     machine the fastest for the CPU default), "onnxruntime" (CPU, fp32) or "torch" (at `precision`; bf16 wins
     for ViT-S/16@224 on CPU, and the one for a GPU)."""
+    cpu_wakeup_latency_us: int = 0
+    """While the node runs, keep every CPU's wake-up latency at most this (Linux PM QoS, /dev/cpu_dma_latency:
+    0 means idle CPUs poll instead of sleeping, as in real-time control set-ups); -1 leaves the system's
+    setting. Needs write access to that file (root, or a udev rule); without it the node warns and runs on.
+    On this project's 2-core VM it took the CPU default's latency from image to command from 7.6-7.9 to
+    6.3-6.4 ms at p50 and 10.5-12.2 to 8.3-9.4 ms at p99 (bench/policy_latency.py); idle CPUs then draw full
+    power."""
     trace: bool = False
     """Publish ~/trace, a JSON per command: its number, the fraction of a period since the previous one and, for
     the first command from each image, that image's stamp and age (bench/policy_latency.py, the tests);
@@ -150,6 +158,7 @@ class PolicyNode(PrecontrolNode):
             raise ValueError(f"parameter 'status_rate_hz' must be positive, got {cfg.status_rate_hz}")
         if cfg.output not in OUTPUTS:
             raise ValueError(f"parameter 'output' must be one of {OUTPUTS}, got {cfg.output!r}")
+        self.wakeup_latency_fd = self._hold_wakeup_latency(cfg.cpu_wakeup_latency_us)
         torch.set_num_threads(cfg.torch_threads)
         # Every torch op releases and retakes the GIL; with the encoder thread busy, each retake may wait a whole
         # switch interval (5 ms by default), which made command periods late under load. 0.5 ms bounds that.
@@ -210,6 +219,22 @@ class PolicyNode(PrecontrolNode):
         self.create_service(Trigger, "~/reset", self.on_reset_service)
         self.command_timer = self.create_timer(1.0 / self.rate_hz, lambda: self.command(from_frame=False))
         self.create_timer(1.0 / cfg.status_rate_hz, self.publish_status)
+
+    def _hold_wakeup_latency(self, microseconds: int) -> int | None:
+        """The PM QoS request of cpu_wakeup_latency_us (its open file descriptor), or None."""
+        if microseconds < 0:
+            return None
+        try:
+            fd = hold_cpu_wakeup_latency(microseconds)
+        except OSError as error:
+            self.get_logger().warning(
+                f"cannot hold the CPUs' wake-up latency at {microseconds} us ({CPU_DMA_LATENCY}: {error}); they may "
+                "sleep deeply between frames, which added 1.3-1.6 ms to the latency p50 on the project's test "
+                "machine. Run as root or give this user write access to it, or set cpu_wakeup_latency_us:=-1")
+            return None
+        self.get_logger().info(f"holding the CPUs' wake-up latency at {microseconds} us ({CPU_DMA_LATENCY}) "
+                               "while running")
+        return fd
 
     def _limits(self):
         cfg, bundle = self.config, self.bundle
@@ -422,6 +447,7 @@ class PolicyNode(PrecontrolNode):
             "estop_publishers": self.count_publishers(self.estop_topic),
             # embed_cpu: the encoder thread's own CPU time, what embed would be on an otherwise idle core.
             "encoder_runtime": self.bundle.encoder.runtime,
+            "cpu_wakeup_latency_us": None if self.wakeup_latency_fd is None else self.config.cpu_wakeup_latency_us,
             "inference_ms": {"embed": percentiles(self.embed_ms), "embed_cpu": percentiles(self.embed_cpu_ms),
                              "policy": percentiles(self.act_ms)},
             "limit_hits": dict(commander.filter.hits), "counts": {**self.counts, **commander.counts},
@@ -434,6 +460,9 @@ class PolicyNode(PrecontrolNode):
 
     def destroy_node(self):
         self.encoder_worker.close()
+        if self.wakeup_latency_fd is not None:
+            os.close(self.wakeup_latency_fd)
+            self.wakeup_latency_fd = None
         super().destroy_node()
 
 

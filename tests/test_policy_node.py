@@ -7,6 +7,8 @@ rate, in the controller's order, within every limit; hold the measured position 
 keep an e-stop latched until reset.
 """
 import json
+import os
+import struct
 
 import numpy as np
 import pytest
@@ -14,6 +16,7 @@ from rclpy.qos import QoSProfile
 from std_msgs.msg import Bool, String
 from std_srvs.srv import SetBool, Trigger
 
+from nodes.base import CPU_DMA_LATENCY
 from policy_fixtures import make_bundle
 from policy_probe import Probe, start_policy_node, start_standin, stop
 
@@ -75,6 +78,14 @@ def test_commands_rate_order_limits_hold_and_estop(graph):
         f"policy node never ran: {probe.status}\n{(tmp / 'policy.log').read_text()}"
     assert probe.spin_until(lambda: probe.commands, timeout=5), "running, but no commands arrive"
     start = probe.commands[0][0]
+    # While it runs, the CPUs are kept out of deep idle (PM QoS), or the node said why it could not.
+    if os.access(CPU_DMA_LATENCY, os.W_OK):
+        assert probe.status["cpu_wakeup_latency_us"] == 0
+        with open(CPU_DMA_LATENCY, "rb") as qos:
+            assert struct.unpack("i", qos.read(4))[0] == 0
+    else:
+        assert probe.status["cpu_wakeup_latency_us"] is None
+        assert "cannot hold the CPUs' wake-up latency" in (tmp / "policy.log").read_text()
 
     # --- running: rate, order, limits (let the arm run into joint 7's lower limit)
     images_before = probe.status["counts"]["images"]
