@@ -16,7 +16,6 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file
 
-from learner.onnx_vit import export_onnx, onnx_session
 from learner.vit import VIT_CONFIGS, ViTConfig, VisionTransformer
 
 DEFAULT_CONFIG = "vit_tiny_d6_patch8_64"
@@ -89,9 +88,9 @@ class FrozenEncoder:
 
     precision: "auto" (bf16 where native, see default_dtype), "fp32" or "bf16".
     runtime: "torch", or "onnxruntime": the ViT as an ONNX graph of one frame, preprocessing inside
-    (learner.onnx_vit; built in memory: seconds), run by ONNX Runtime on CPU in fp32, `threads` threads, one
-    frame per run. That is 2-3x faster than torch for one image at a time (the policy node: per-op overheads
-    dominate), and slower for batches, where torch's bf16 matmuls win.
+    (learner.onnx_vit, built in memory in a fraction of a second), run by ONNX Runtime on CPU in fp32,
+    `threads` threads, one frame per run. That is 2-3x faster than torch for one image at a time (the policy
+    node: per-op overheads dominate), and slower for batches, where torch's bf16 matmuls win.
     "onnxruntime-int8": the same with the blocks' weights quantised to int8 and activations quantised per call
     (ONNX Runtime's dynamic quantisation): a quarter of the weight bytes, about 2x fp32's speed for one frame
     here, and embeddings within about 1% of fp32's.
@@ -99,8 +98,8 @@ class FrozenEncoder:
     batches that is 1.1-1.6x torch's speed here (attention is then most of what remains); for the CPU default
     it gains nothing. Batches are padded to a power of two (at most max_batch), and each such size compiles on
     its first call (or in warm_up), 10-20 s here: a runtime for long-running batch work, not for start-up.
-    onnx_model: for the onnxruntime runtimes, `vit` already exported by onnx_vit_model (the export takes
-    seconds: fastest_single_frame_encoder makes one for both); None exports it here.
+    onnx_model: for the onnxruntime runtimes, `vit` already as onnx_vit_model's graph
+    (fastest_single_frame_encoder makes one for both); None builds it here.
     """
 
     def __init__(self, vit: VisionTransformer, precision: str = "auto", device: str | torch.device | None = None,
@@ -130,6 +129,8 @@ class FrozenEncoder:
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
             self._compiled = torch.compile(self.vit, dynamic=False)
         if onnx:
+            from learner.onnx_vit import onnx_session  # with onnx: loaded only for these runtimes
+
             model = onnx_model if onnx_model is not None else onnx_vit_model(self.vit)
             self._session = onnx_session(model, threads, int8=runtime == "onnxruntime-int8")
 
@@ -183,6 +184,8 @@ class FrozenEncoder:
 def onnx_vit_model(vit: VisionTransformer):
     """vit (fp32, CPU) as the ONNX graph of the onnxruntime runtimes: one uint8 frame in, this module's
     preprocessing inside (learner.onnx_vit.export_onnx)."""
+    from learner.onnx_vit import export_onnx  # onnx takes a second to import: only these runtimes need it
+
     return export_onnx(vit, IMAGENET_MEAN, IMAGENET_STD)
 
 
@@ -198,7 +201,7 @@ def fastest_single_frame_encoder(make_vit: Callable[[], VisionTransformer], prec
     if candidates[0].device.type == "cpu":
         try:
             model = onnx_vit_model(make_vit().eval())
-        except Exception as error:  # an op the exporter does not know: torch it is
+        except Exception as error:  # a ViT the graph builder does not cover: torch it is
             warnings.warn(f"no onnxruntime encoder ({type(error).__name__}: {str(error)[:300]})", stacklevel=2)
             model = None
         for runtime in ("onnxruntime", "onnxruntime-int8") if model is not None else ():

@@ -27,8 +27,6 @@ from learner.vit import VisionTransformer
 
 PATCH_WEIGHT = "patch_weight"
 """Initializer name of the fp32 patch projection, which int8 quantisation leaves alone."""
-LAYER_NORM_EPS = 1e-6
-"""learner.vit's LayerNorm eps (MAE's)."""
 
 
 class _GraphBuilder:
@@ -54,7 +52,7 @@ class _GraphBuilder:
                   self.constant(f"{name}.x_bias", x_bias)]
         outputs = [name, "", "", f"{name}.sum"]  # the mean and inverse deviation are not needed
         self.nodes.append(helper.make_node("SkipLayerNormalization", inputs, outputs, name=name,
-                                           domain="com.microsoft", epsilon=LAYER_NORM_EPS))
+                                           domain="com.microsoft", epsilon=norm.eps))
         return name, f"{name}.sum"
 
 
@@ -82,7 +80,7 @@ def export_onnx(vit: VisionTransformer, mean: tuple[float, ...], std: tuple[floa
 
     normed = b.node("LayerNormalization", [x, b.constant("blocks.0.norm1.weight", vit.blocks[0].norm1.weight),
                                            b.constant("blocks.0.norm1.bias", vit.blocks[0].norm1.bias)],
-                    "blocks.0.norm1", epsilon=LAYER_NORM_EPS, axis=-1)
+                    "blocks.0.norm1", epsilon=vit.blocks[0].norm1.eps, axis=-1)
     for i, block in enumerate(vit.blocks):
         name = f"blocks.{i}"
         a = b.node("Attention", [normed, b.constant(f"{name}.attn.qkv.weight", block.attn.qkv.weight.t()),
@@ -106,10 +104,11 @@ def export_onnx(vit: VisionTransformer, mean: tuple[float, ...], std: tuple[floa
                              b.constant("patch_end", np.array([1 + g * g], np.int64)),
                              b.constant("token_axis", np.array([1], np.int64))], "patch_tokens_out")
         b.node("ReduceMean", [x, b.constant("mean_axes", np.array([1], np.int64))], "embeddings", keepdims=0)
-    graph = helper.make_graph(
-        b.nodes, "vit", [helper.make_tensor_value_info("images", TensorProto.UINT8, [1, c.image_size, c.image_size, 3])],
-        [helper.make_tensor_value_info("embeddings", TensorProto.FLOAT, [1, d])], b.initializers)
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18), helper.make_opsetid("com.microsoft", 1)])
+    images = helper.make_tensor_value_info("images", TensorProto.UINT8, [1, c.image_size, c.image_size, 3])
+    embeddings = helper.make_tensor_value_info("embeddings", TensorProto.FLOAT, [1, d])
+    graph = helper.make_graph(b.nodes, "vit", [images], [embeddings], b.initializers)
+    opsets = [helper.make_opsetid("", 18), helper.make_opsetid("com.microsoft", 1)]
+    model = helper.make_model(graph, opset_imports=opsets)
     model.ir_version = 9  # what this ONNX Runtime reads
     onnx.checker.check_model(model)
     return model
