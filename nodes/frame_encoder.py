@@ -67,17 +67,17 @@ class EncoderWorker:
             self.last_arrival = received
             self.condition.notify()
 
-    def ready_within(self, seconds: float) -> bool:
+    def ready_within(self, seconds: float, by_rhythm: bool = True) -> bool:
         """Whether an embedding newer than the last one is expected within `seconds`, by the recent encoding
-        times: a frame is waiting or being encoded and will be done by then, or none is, and the camera's rhythm
-        says that the next one arrives and is encoded by then (not once that frame is a quarter interval late:
-        the camera may have stopped)."""
+        times: a frame is waiting or being encoded and will be done by then, or (by_rhythm) none is, and the
+        camera's rhythm says that the next one arrives and is encoded by then (not once that frame is a quarter
+        interval late: the camera may have stopped)."""
         since, pending, now = self.encoding_since, self.pending, time.monotonic()
         typical = statistics.median(self.recent_seconds) if self.recent_seconds else 0.0
         if since is not None or pending is not None:
             start = since if since is not None else now
             return start + typical - now <= seconds
-        if self.last_arrival is None or not self.arrival_intervals:
+        if not by_rhythm or self.last_arrival is None or not self.arrival_intervals:
             return False
         interval = statistics.median(self.arrival_intervals)
         expected = self.last_arrival + interval

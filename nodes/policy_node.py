@@ -46,6 +46,9 @@ GIL_SWITCH_INTERVAL_S = 0.0005
 FRAME_COMMAND_SPACING = 0.8
 """Periods between two commands that frames trigger, at least: a camera faster than rate_hz does not speed the
 commands up (frame commands come at most 1.25 x rate_hz; the timer waits for them)."""
+MAX_TICK_WAIT = 2.5
+"""Periods since the last command within which a timer tick still waits for a frame in the encoder (one tick
+also waits for a frame only expected by the camera's rhythm); past it the timer commands regardless."""
 NOT_ARMED = "not armed: call ~/reset (std_srvs/Trigger) to start the policy"
 # Commands must arrive: reliable (readers of either reliability match a reliable writer).
 RELIABLE = QoSProfile(depth=10)
@@ -347,9 +350,9 @@ class PolicyNode(PrecontrolNode):
 
         A frame goes at once when min_period_fraction of a period has passed since the last command and
         FRAME_COMMAND_SPACING since the last frame's, and restarts the timer, which so falls in step with the
-        camera. The timer waits, once, for a frame that is about to be ready (by the recent encoding times and
-        the camera's rhythm): its own tick would act on the previous frame, and delay that frame's command by
-        the rate limiter's spacing. With min_period_fraction 1, only the timer commands, a period at a time."""
+        camera. The timer waits for a frame in the encoder that is about to be ready (by the recent encoding
+        times), and once for one the camera's rhythm says is about to arrive: its own tick would act on the
+        previous frame, and delay that frame's command by the rate limiter's spacing. With min_period_fraction 1, only the timer commands, a period at a time."""
         with self.command_lock:
             minimum = self.config.min_period_fraction
             if minimum == 1.0:
@@ -368,7 +371,8 @@ class PolicyNode(PrecontrolNode):
             if from_frame:
                 self.last_frame_command_time = now
                 self.command_timer.reset()  # the next tick a period from now: in step with the camera
-            elif elapsed < 1.5 * period and self.encoder_worker.ready_within(0.5 * period):
+            elif elapsed < MAX_TICK_WAIT * period and self.encoder_worker.ready_within(
+                    0.5 * period, by_rhythm=elapsed < 1.5 * period):
                 self.counts["ticks_waiting_for_frame"] += 1
                 return
             self.fraction = min(1.0, max(minimum, elapsed / period))

@@ -32,6 +32,7 @@ def test_ready_within_expects_the_next_frame_by_the_camera_rhythm():
         # The next frame is due 0.1 s after the last one: within 0.15 s, not within 0.05 s.
         assert worker.ready_within(0.15)
         assert not worker.ready_within(0.05)
+        assert not worker.ready_within(0.15, by_rhythm=False)  # nothing in the encoder
         submit_camera(worker, 0.1, time.monotonic() - 0.2)  # its last frame two intervals ago: it has stopped
         assert settled(worker)
         assert not worker.ready_within(1.0)
