@@ -80,8 +80,8 @@ class PolicyNodeConfig:
     min_period_fraction: float = 0.5
     """No two commands closer than this fraction of 1/rate_hz (the rate limiter). A newly encoded frame is acted
     on at once if that much of a period has passed since the last command (and 0.8 of one since the last frame
-    did so), else as soon as that much has; the limits scale to the time since the previous command. 1.0: commands on
-    the fixed-rate timer only, whose wait (up to a period) adds to the latency."""
+    did so), else as soon as that much has; the limits scale to the time since the previous command. 1.0:
+    commands on the fixed-rate timer only, whose wait (up to a period) adds to the latency."""
     dry_run: bool = False
     """Publish only to shadow_topic, never to command_topic (no command publisher is created)."""
     shadow_topic: str = "~/dry_run_commands"
@@ -134,9 +134,9 @@ class PolicyNodeConfig:
     """While the node runs, keep every CPU's wake-up latency at most this (Linux PM QoS, /dev/cpu_dma_latency:
     0 means idle CPUs poll instead of sleeping, as in real-time control set-ups); -1 leaves the system's
     setting. Needs write access to that file (root, or a udev rule); without it the node warns and runs on.
-    On this project's 2-core VM it took the CPU default's latency from image to command from 7.6-7.9 to
-    6.3-6.4 ms at p50 and 10.5-12.2 to 8.3-9.4 ms at p99 (bench/policy_latency.py); idle CPUs then draw full
-    power."""
+    On this project's 2-core VM, without it the CPU default's latency from image to command was 0.6-2.0 ms
+    longer at p50 in seven side-by-side pairs of bench/policy_latency.py runs, and 0.4-5.1 ms at p99 in six
+    of them; idle CPUs then draw full power."""
     trace: bool = False
     """Publish ~/trace, a JSON per command: its number, the fraction of a period since the previous one and, for
     the first command from each image, that image's stamp and age (bench/policy_latency.py, the tests);
@@ -232,7 +232,7 @@ class PolicyNode(PrecontrolNode):
         except OSError as error:
             self.get_logger().warning(
                 f"cannot hold the CPUs' wake-up latency at {microseconds} us ({CPU_DMA_LATENCY}: {error}); they may "
-                "sleep deeply between frames, which added 1.3-1.6 ms to the latency p50 on the project's test "
+                "sleep deeply between frames, which added 0.6-2 ms to the latency p50 on the project's test "
                 "machine. Run as root or give this user write access to it, or set cpu_wakeup_latency_us:=-1")
             return None
         self.get_logger().info(f"holding the CPUs' wake-up latency at {microseconds} us ({CPU_DMA_LATENCY}) "
