@@ -352,7 +352,8 @@ class PolicyNode(PrecontrolNode):
         FRAME_COMMAND_SPACING since the last frame's, and restarts the timer, which so falls in step with the
         camera. The timer waits for a frame in the encoder that is about to be ready (by the recent encoding
         times), and once for one the camera's rhythm says is about to arrive: its own tick would act on the
-        previous frame, and delay that frame's command by the rate limiter's spacing. With min_period_fraction 1, only the timer commands, a period at a time."""
+        previous frame, and delay that frame's command by the rate limiter's spacing. With min_period_fraction
+        1, only the timer commands, a period at a time."""
         with self.command_lock:
             minimum = self.config.min_period_fraction
             if minimum == 1.0:
