@@ -33,7 +33,7 @@ from safetensors.torch import load_file, save_file
 
 from learner.actor_critic import ActorCritic, ActorCriticSpec
 from learner.checkpoint import checkpoint_paths, load_policy, run_settings
-from learner.encoder import (IMAGENET_MEAN, IMAGENET_STD, FrozenEncoder, center_crop_resize, config_from_dict,
+from learner.encoder import (IMAGENET_MEAN, IMAGENET_STD, FrozenEncoder, config_from_dict, crop_resize_uint8,
                              fastest_single_frame_encoder, load_vit)
 from learner.vit import POOLS
 
@@ -326,13 +326,12 @@ class PolicyBundle:
 
     def encoder_input(self, image: np.ndarray, bgr: bool = False) -> np.ndarray:
         """One camera frame (H, W, 3) uint8 of any size, RGB (or BGR with bgr=True) -> (1, S, S, 3) uint8 RGB at
-        the encoder's size S: the centred square, resized as uint8 (learner.encoder.center_crop_resize).
+        the encoder's size S: the centred square, resized as uint8 (learner.encoder.crop_resize_uint8).
 
         Channels are swapped only after the resize, on S x S pixels instead of the camera's."""
         with warnings.catch_warnings():  # a read-only view of the message's buffer: only ever read
             warnings.simplefilter("ignore", UserWarning)
-            x = torch.from_numpy(image).permute(2, 0, 1)[None]  # (1, 3, H, W), channels-last in memory
-        pixels = center_crop_resize(x, self.encoder.image_size).permute(0, 2, 3, 1).numpy()
+            pixels = crop_resize_uint8(image[None], self.encoder.image_size).permute(0, 2, 3, 1).numpy()
         return np.ascontiguousarray(pixels[..., ::-1] if bgr else pixels)
 
     def embed(self, image: np.ndarray, bgr: bool = False) -> np.ndarray:
