@@ -4,14 +4,17 @@
   field's default, so `--ros-args -p field:=value` and remapping work; `self.config` holds the values.
 - `self.subscribe(...)`: a subscription whose callback is guarded: a message that makes it raise is logged,
   counted in `self.malformed_messages[topic]`, and dropped, and the node keeps running.
-- `run_node(factory)`: the process main(): init, spin until SIGINT/SIGTERM, clean shutdown, exit code.
+- `run_node(factory)`: the process main(): init, spin until SIGINT/SIGTERM, clean shutdown (bounded in time),
+  exit code.
 """
 import ctypes
 import ctypes.util
 import dataclasses
+import faulthandler
 import os
 import struct
 import sys
+import threading
 import typing
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -129,10 +132,34 @@ def keep_freed_memory() -> None:
     mallopt(M_MMAP_THRESHOLD, LARGEST_HEAP_BLOCK)
 
 
+CLEAN_UP_DEADLINE_S = 4.0
+"""How long a node's clean-up after its spin loop (its own files and workers, then ROS's teardown of its entities
+and context) may take before the process ends without the rest. Fast DDS's teardown can block for good, for
+example after a peer was killed with kill -9; this is under the supervisor's stop_timeout_s (5 s), so that such a
+node still stops on SIGINT instead of waiting for the escalation to SIGKILL."""
+
+
+def exit_unless_cancelled(seconds: float, what: str) -> threading.Timer:
+    """A started daemon timer: unless cancelled within `seconds`, it writes every thread's stack and a line
+    naming `what` to stderr and ends the process with exit code 0 (a node's work is over once it cleans up: it
+    was stopped, or it finished)."""
+    def give_up():
+        faulthandler.dump_traceback(all_threads=True)
+        print(f"[precontrol] {what} did not finish within {seconds:g} s (stacks above); exiting without it",
+              file=sys.stderr, flush=True)
+        os._exit(0)
+
+    timer = threading.Timer(seconds, give_up)
+    timer.daemon = True
+    timer.start()
+    return timer
+
+
 def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
              executor_type: Callable[[], Executor] = EventsExecutor) -> int:
     """Init rclpy, build the node, spin until SIGINT/SIGTERM or rclpy shutdown (a node that is done calls
-    rclpy.try_shutdown()), clean up; returns the exit code (0). Usage: `sys.exit(run_node(MyNode))`.
+    rclpy.try_shutdown()), clean up within CLEAN_UP_DEADLINE_S; returns the exit code (0).
+    Usage: `sys.exit(run_node(MyNode))`.
 
     EventsExecutor receives several times faster than the default executor, but in this rclpy it cannot call
     two-argument (message info) callbacks: such nodes pass executor_type=SingleThreadedExecutor. Its spin()
@@ -156,7 +183,11 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        deadline = exit_unless_cancelled(CLEAN_UP_DEADLINE_S, "the clean-up (destroy_node, rclpy shutdown)")
+        try:
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown()
+        finally:
+            deadline.cancel()
     return 0

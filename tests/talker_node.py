@@ -1,12 +1,14 @@
 """A tiny real node for the node-toolkit and supervisor tests, built on nodes/base.py.
 
 Publishes JSON {"count", "label", "period", "received", "malformed", "pid"} on `count` every `period`
-seconds, and reads sensor_msgs/Image on `images` (a malformed one is counted by the guard, not fatal).
+seconds, and reads sensor_msgs/Image on `images` (a malformed one is counted by the guard, not fatal);
+its destroy_node takes `clean_up_s`.
     python tests/talker_node.py --ros-args -p label:=x -r __ns:=/t
 """
 import json
 import os
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +28,8 @@ class TalkerConfig:
     """seconds between counts"""
     label: str = "talker"
     """echoed in every message, to check parameter overrides"""
+    clean_up_s: float = 0.0
+    """how long destroy_node takes: a stand-in for a clean-up that hangs"""
 
 
 class TalkerNode(PrecontrolNode):
@@ -46,6 +50,11 @@ class TalkerNode(PrecontrolNode):
         self.publisher.publish(String(data=json.dumps({
             "count": self.count, "label": self.config.label, "period": self.config.period,
             "received": self.received, "malformed": sum(self.malformed_messages.values()), "pid": os.getpid()})))
+
+
+    def destroy_node(self):
+        time.sleep(self.config.clean_up_s)
+        super().destroy_node()
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 """nodes/base.py in real processes over real DDS: parameters and remapping, the malformed-message guard,
-clean exit on SIGINT and SIGTERM."""
+clean exit on SIGINT and SIGTERM, the deadline on a clean-up that hangs."""
 import os
 import signal
 import subprocess
@@ -17,7 +17,7 @@ from sensor_msgs.msg import Image
 
 from listener import Listener
 from msgs_py.image import numpy_to_image
-from nodes.base import PrecontrolNode, declare_config, run_node
+from nodes.base import CLEAN_UP_DEADLINE_S, PrecontrolNode, declare_config, run_node
 from nodes.graph import STEP_QOS
 
 TALKER = Path(__file__).with_name("talker_node.py")
@@ -84,6 +84,17 @@ def test_sigterm_stops_cleanly(listener, tmp_path):
     assert returncode == 0, output
     assert "Traceback" not in output
     assert seconds < 3
+
+
+def test_a_clean_up_that_hangs_ends_at_the_deadline(listener, tmp_path):
+    talker = start_talker("-p", "clean_up_s:=60.0", "-r", "__ns:=/t3", tmp_path=tmp_path)
+    listener.listen("/t3/count")
+    assert listener.spin_until(lambda: listener.messages["/t3/count"], timeout=20)
+    returncode, seconds, output = stop(talker, signal.SIGINT, timeout=CLEAN_UP_DEADLINE_S + 5)
+    assert returncode == 0, output
+    assert CLEAN_UP_DEADLINE_S <= seconds < CLEAN_UP_DEADLINE_S + 2, output
+    assert "the clean-up (destroy_node, rclpy shutdown) did not finish within 4 s" in output
+    assert "in destroy_node" in output, "no stack of the hung clean-up"
 
 
 def test_wrong_parameter_type_fails_with_its_name(tmp_path):
