@@ -12,6 +12,7 @@ import ctypes.util
 import dataclasses
 import faulthandler
 import os
+import signal
 import struct
 import sys
 import threading
@@ -133,32 +134,64 @@ def keep_freed_memory() -> None:
 
 
 CLEAN_UP_DEADLINE_S = 4.0
-"""How long a node's clean-up after its spin loop (its own files and workers, then ROS's teardown of its entities
-and context) may take before the process ends without the rest. Fast DDS's teardown can block for good, for
-example after a peer was killed with kill -9; this is under the supervisor's stop_timeout_s (5 s), so that such a
-node still stops on SIGINT instead of waiting for the escalation to SIGKILL."""
+"""How long a node may take to end after SIGINT or SIGTERM, or after its spin loop ends by itself: its own files
+and workers, then ROS's teardown of its entities and context. Fast DDS's teardown can block for good (a CI run
+saw a node wait for SIGKILL after a peer's kill -9); this is under the supervisor's stop_timeout_s (5 s), so that
+such a node still stops on SIGINT instead of waiting for the escalation."""
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
-def exit_unless_cancelled(seconds: float, what: str) -> threading.Timer:
-    """A started daemon timer: unless cancelled within `seconds`, it writes every thread's stack and a line
-    naming `what` to stderr and ends the process with exit code 0 (a node's work is over once it cleans up: it
-    was stopped, or it finished)."""
-    def give_up():
+class CleanUpDeadline:
+    """Ends the process `seconds` after arm() unless cancel() comes first, writing every thread's stack and a
+    line to stderr, with exit code 0 (a node's work is over once it cleans up: it was stopped, or it finished).
+
+    arm() is called by run_node when the spin loop ends, and by a daemon thread on the first SIGINT or SIGTERM;
+    the first call counts. The thread is woken through signal.set_wakeup_fd, which CPython's C signal handler
+    writes to (rclpy's handlers chain to it) even while the main thread is stuck in C code. Main thread only."""
+
+    def __init__(self, seconds: float):
+        self.seconds = seconds
+        self._timer = threading.Timer(seconds, self._give_up)
+        self._timer.daemon = True
+        self._armed = threading.Lock()
+        # A Python-level SIGTERM handler puts CPython's C handler (and so the wake-up write) behind rclpy's.
+        self._sigterm_handler = signal.getsignal(signal.SIGTERM)
+        if self._sigterm_handler == signal.SIG_DFL:
+            signal.signal(signal.SIGTERM, lambda signum, frame: None)
+        read_fd, self._write_fd = os.pipe()
+        os.set_blocking(self._write_fd, False)
+        self._wakeup_fd = signal.set_wakeup_fd(self._write_fd)
+        threading.Thread(target=self._arm_on_signal, args=(read_fd,), daemon=True).start()
+
+    def _arm_on_signal(self, read_fd: int) -> None:
+        with os.fdopen(read_fd, "rb", buffering=0) as wakeups:
+            while signals := wakeups.read(16):  # empty at cancel(): the write end is closed
+                if any(signum in STOP_SIGNALS for signum in signals):
+                    self.arm()
+
+    def arm(self) -> None:
+        if self._armed.acquire(blocking=False):
+            self._timer.start()
+
+    def cancel(self) -> None:
+        self._timer.cancel()
+        signal.set_wakeup_fd(self._wakeup_fd)
+        if self._sigterm_handler == signal.SIG_DFL:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        os.close(self._write_fd)
+
+    def _give_up(self) -> None:
         faulthandler.dump_traceback(all_threads=True)
-        print(f"[precontrol] {what} did not finish within {seconds:g} s (stacks above); exiting without it",
-              file=sys.stderr, flush=True)
+        print(f"[precontrol] the node did not end within {self.seconds:g} s of its stop (stacks above); "
+              "exiting without the rest of its clean-up", file=sys.stderr, flush=True)
         os._exit(0)
-
-    timer = threading.Timer(seconds, give_up)
-    timer.daemon = True
-    timer.start()
-    return timer
 
 
 def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
              executor_type: Callable[[], Executor] = EventsExecutor) -> int:
     """Init rclpy, build the node, spin until SIGINT/SIGTERM or rclpy shutdown (a node that is done calls
-    rclpy.try_shutdown()), clean up within CLEAN_UP_DEADLINE_S; returns the exit code (0).
+    rclpy.try_shutdown()), clean up; ends within CLEAN_UP_DEADLINE_S of a stop signal or of the loop's end
+    wherever it hangs (CleanUpDeadline); returns the exit code (0).
     Usage: `sys.exit(run_node(MyNode))`.
 
     EventsExecutor receives several times faster than the default executor, but in this rclpy it cannot call
@@ -166,9 +199,10 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
     ignores signals, so the loop spins once at a time and checks rclpy.ok(), which the signal handlers clear.
     """
     keep_freed_memory()
-    rclpy.init(args=sys.argv if args is None else args)
+    deadline = CleanUpDeadline(CLEAN_UP_DEADLINE_S)  # before rclpy.init, whose signal handlers chain to it
     node = None
     try:
+        rclpy.init(args=sys.argv if args is None else args)
         node = node_factory()
         executor = executor_type()
         executor.add_node(node)
@@ -183,7 +217,7 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        deadline = exit_unless_cancelled(CLEAN_UP_DEADLINE_S, "the clean-up (destroy_node, rclpy shutdown)")
+        deadline.arm()
         try:
             if node is not None:
                 node.destroy_node()

@@ -2,13 +2,14 @@
 
 Publishes JSON {"count", "label", "period", "received", "malformed", "pid"} on `count` every `period`
 seconds, and reads sensor_msgs/Image on `images` (a malformed one is counted by the guard, not fatal);
-its destroy_node takes `clean_up_s`.
+with `hang_in` it blocks for good where that says.
     python tests/talker_node.py --ros-args -p label:=x -r __ns:=/t
 """
 import json
 import os
+import ctypes
+import ctypes.util
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,8 +29,9 @@ class TalkerConfig:
     """seconds between counts"""
     label: str = "talker"
     """echoed in every message, to check parameter overrides"""
-    clean_up_s: float = 0.0
-    """how long destroy_node takes: a stand-in for a clean-up that hangs"""
+    hang_in: str = ""
+    """where the node blocks for good in C code, as Fast DDS can: "" nowhere, "callback" (on an image) or
+    "clean_up" (in destroy_node)"""
 
 
 class TalkerNode(PrecontrolNode):
@@ -44,6 +46,8 @@ class TalkerNode(PrecontrolNode):
     def on_image(self, msg: Image) -> None:
         image_to_numpy(msg)
         self.received += 1
+        if self.config.hang_in == "callback":
+            block_in_c()
 
     def publish_count(self) -> None:
         self.count += 1
@@ -51,10 +55,18 @@ class TalkerNode(PrecontrolNode):
             "count": self.count, "label": self.config.label, "period": self.config.period,
             "received": self.received, "malformed": sum(self.malformed_messages.values()), "pid": os.getpid()})))
 
-
     def destroy_node(self):
-        time.sleep(self.config.clean_up_s)
+        if self.config.hang_in == "clean_up":
+            block_in_c()
         super().destroy_node()
+
+
+def block_in_c() -> None:
+    """Lock a default pthread mutex twice: a wait that no signal ends, with the GIL released (ctypes)."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c"))
+    mutex = ctypes.create_string_buffer(64)  # zeroed: PTHREAD_MUTEX_INITIALIZER
+    libc.pthread_mutex_lock(mutex)
+    libc.pthread_mutex_lock(mutex)
 
 
 if __name__ == "__main__":

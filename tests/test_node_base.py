@@ -86,15 +86,25 @@ def test_sigterm_stops_cleanly(listener, tmp_path):
     assert seconds < 3
 
 
-def test_a_clean_up_that_hangs_ends_at_the_deadline(listener, tmp_path):
-    talker = start_talker("-p", "clean_up_s:=60.0", "-r", "__ns:=/t3", tmp_path=tmp_path)
-    listener.listen("/t3/count")
-    assert listener.spin_until(lambda: listener.messages["/t3/count"], timeout=20)
-    returncode, seconds, output = stop(talker, signal.SIGINT, timeout=CLEAN_UP_DEADLINE_S + 5)
+@pytest.mark.parametrize("hang_in, sig, stack", [("clean_up", signal.SIGINT, "in destroy_node"),
+                                                ("callback", signal.SIGTERM, "in on_image")])
+def test_a_node_that_hangs_in_c_ends_at_the_deadline(listener, tmp_path, hang_in, sig, stack):
+    talker = start_talker("-p", f"hang_in:={hang_in}", "-p", "period:=0.05", "-r", f"__ns:=/t3{hang_in}",
+                          tmp_path=tmp_path)
+    listener.listen(f"/t3{hang_in}/count")
+    counts = listener.messages[f"/t3{hang_in}/count"]
+    assert listener.spin_until(lambda: counts, timeout=20)
+    if hang_in == "callback":
+        images = listener.node.create_publisher(Image, f"/t3{hang_in}/images", STEP_QOS)
+        assert listener.spin_until(lambda: images.get_subscription_count() == 1, timeout=10)
+        images.publish(numpy_to_image(np.zeros((4, 4, 3), np.uint8)))
+        heard = len(counts)
+        assert not listener.spin_until(lambda: len(counts) > heard + 1, timeout=1.0), "the callback did not hang"
+    returncode, seconds, output = stop(talker, sig, timeout=CLEAN_UP_DEADLINE_S + 5)
     assert returncode == 0, output
     assert CLEAN_UP_DEADLINE_S <= seconds < CLEAN_UP_DEADLINE_S + 2, output
-    assert "the clean-up (destroy_node, rclpy shutdown) did not finish within 4 s" in output
-    assert "in destroy_node" in output, "no stack of the hung clean-up"
+    assert "the node did not end within 4 s of its stop" in output
+    assert stack in output, "no stack of the hung call"
 
 
 def test_wrong_parameter_type_fails_with_its_name(tmp_path):

@@ -88,7 +88,8 @@ def test_restarts_a_killed_node_and_stops_all_on_ctrl_c(tmp_path):
             output = finish(supervisor, timeout=20)
     stop_seconds = time.monotonic() - start
     assert supervisor.returncode == 0, output
-    assert stop_seconds < 5, f"stopping took {stop_seconds:.1f} s:\n{output}"
+    logs = "".join(f"\n--- {log.name}, end:\n{log.read_text()[-3000:]}" for log in (run_dir / "logs").iterdir())
+    assert stop_seconds < 5, f"stopping took {stop_seconds:.1f} s:\n{output}{logs}"
     assert not alive(restarted_pid) and not alive(other_pid)
 
     log = events(run_dir)
