@@ -5,10 +5,10 @@ seconds, and reads sensor_msgs/Image on `images` (a malformed one is counted by 
 with `hang_in` it blocks for good where that says.
     python tests/talker_node.py --ros-args -p label:=x -r __ns:=/t
 """
-import json
-import os
 import ctypes
 import ctypes.util
+import json
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
