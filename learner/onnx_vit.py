@@ -2,16 +2,15 @@
 "onnxruntime" and "onnxruntime-int8"): one uint8 frame at the encoder's size in, the ViT's embedding out.
 
 A frame of the CPU default is small enough that ONNX Runtime's cost per node counts, so the graph is written
-here node by node from the ViT's weights, with ONNX Runtime's fused transformer ops, instead of exported from
-torch. For the CPU default that is 59 nodes instead of torch.onnx's 239, built in 0.05 s instead of 3 s; in
-int8, 10-15% less time a frame at a camera's pace (3.3-3.9 against 3.7-4.6 ms, a frame every 16 ms, here;
-back to back both take about the same), and embeddings of simulator frames within 0.8% of fp32's instead of
-1.2%:
+here node by node from the ViT's weights, with ONNX Runtime's fused attention, instead of exported from torch.
+For the CPU default that is 81 nodes instead of torch.onnx's 239, built in 0.05 s instead of 3 s; in int8,
+2.8 against 3.7-4.6 ms a frame at a camera's pace (a frame every 16 ms, here), and embeddings of simulator
+frames within 0.8% of fp32's instead of 1.2%:
 - the ImageNet normalisation is folded into the patch projection, one fp32 product over the uint8 pixels'
   patches (not a convolution, which took ONNX Runtime's int8 path 8% of the frame); it stays fp32 in the int8
   model, where the raw 0-255 inputs would cost accuracy;
 - each block's attention is one com.microsoft.Attention (qkv projection, heads, softmax; QAttention once
-  quantised), and each residual add is fused with the LayerNorm that follows it (SkipLayerNormalization);
+  quantised); the residual adds and LayerNorms stay plain ops (residual_layer_norm says why);
 - the batch is one frame, so every shape is a constant.
 """
 import logging
@@ -45,15 +44,16 @@ class _GraphBuilder:
         self.nodes.append(helper.make_node(op, inputs, [output], name=output, domain=domain, **attributes))
         return output
 
-    def skip_layer_norm(self, x: str, residual: str, norm: torch.nn.LayerNorm, x_bias: torch.Tensor,
-                        name: str) -> tuple[str, str]:
-        """norm(x + x_bias + residual) and that sum (the new residual stream), in one node."""
-        inputs = [x, residual, self.constant(f"{name}.weight", norm.weight), self.constant(f"{name}.bias", norm.bias),
-                  self.constant(f"{name}.x_bias", x_bias)]
-        outputs = [name, "", "", f"{name}.sum"]  # the mean and inverse deviation are not needed
-        self.nodes.append(helper.make_node("SkipLayerNormalization", inputs, outputs, name=name,
-                                           domain="com.microsoft", epsilon=norm.eps))
-        return name, f"{name}.sum"
+    def residual_layer_norm(self, x: str, residual: str, norm: torch.nn.LayerNorm, x_bias: torch.Tensor,
+                            name: str) -> tuple[str, str]:
+        """norm(x + x_bias + residual) and that sum (the new residual stream). Three plain nodes, not one
+        com.microsoft.SkipLayerNormalization: that took 72 against 11 us a (65, 192) norm here, and ONNX
+        Runtime folds the bias add into the product before it."""
+        x = self.node("Add", [x, self.constant(f"{name}.x_bias", x_bias)], f"{name}.biased")
+        total = self.node("Add", [x, residual], f"{name}.sum")
+        return self.node("LayerNormalization", [total, self.constant(f"{name}.weight", norm.weight),
+                                                self.constant(f"{name}.bias", norm.bias)],
+                         name, epsilon=norm.eps, axis=-1), total
 
 
 def export_onnx(vit: VisionTransformer, mean: tuple[float, ...], std: tuple[float, ...]) -> onnx.ModelProto:
@@ -87,13 +87,13 @@ def export_onnx(vit: VisionTransformer, mean: tuple[float, ...], std: tuple[floa
                                  b.constant(f"{name}.attn.qkv.bias", block.attn.qkv.bias)],
                    f"{name}.attn", domain="com.microsoft", num_heads=block.attn.num_heads)
         a = b.node("MatMul", [a, b.constant(f"{name}.attn.proj.weight", block.attn.proj.weight.t())], f"{name}.proj")
-        normed, x = b.skip_layer_norm(a, x, block.norm2, block.attn.proj.bias, f"{name}.norm2")
+        normed, x = b.residual_layer_norm(a, x, block.norm2, block.attn.proj.bias, f"{name}.norm2")
         m = b.node("MatMul", [normed, b.constant(f"{name}.mlp.fc1.weight", block.mlp.fc1.weight.t())], f"{name}.fc1")
         m = b.node("Add", [m, b.constant(f"{name}.mlp.fc1.bias", block.mlp.fc1.bias)], f"{name}.fc1.biased")
         m = b.node("Gelu", [m], f"{name}.gelu", domain="com.microsoft")
         m = b.node("MatMul", [m, b.constant(f"{name}.mlp.fc2.weight", block.mlp.fc2.weight.t())], f"{name}.fc2")
         if i + 1 < len(vit.blocks):  # the next block's norm1 over this residual sum
-            normed, x = b.skip_layer_norm(m, x, vit.blocks[i + 1].norm1, block.mlp.fc2.bias, f"blocks.{i + 1}.norm1")
+            normed, x = b.residual_layer_norm(m, x, vit.blocks[i + 1].norm1, block.mlp.fc2.bias, f"blocks.{i + 1}.norm1")
         else:
             m = b.node("Add", [m, b.constant(f"{name}.mlp.fc2.bias", block.mlp.fc2.bias)], f"{name}.fc2.biased")
             x = b.node("Add", [m, x], "tokens_out")

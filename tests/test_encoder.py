@@ -149,14 +149,14 @@ def test_onnxruntime_runtime_matches_torch_fp32(frames):
 def test_onnx_graph_is_the_vit_for_any_camera_size(frames, pool):
     """learner.onnx_vit's hand-built graph (normalisation folded into the patch projection, fused attention and
     norms) computes the ViT's embedding from uint8 frames, for both poolings and several heads, when frames
-    need cropping and resizing first; and stays small: about ten nodes a block."""
+    need cropping and resizing first; and stays small: about twelve nodes a block."""
     torch.manual_seed(1)
     vit = VisionTransformer(ViTConfig(image_size=32, patch_size=8, embed_dim=64, depth=3, num_heads=4, pool=pool))
     camera = np.ascontiguousarray(np.concatenate([frames, frames[:, :, :16]], axis=2))  # (8, 64, 80, 3)
     reference = FrozenEncoder(vit, precision="fp32", device="cpu").encode(camera)
     onnx = FrozenEncoder(vit, precision="fp32", device="cpu", runtime="onnxruntime")
     np.testing.assert_allclose(onnx.encode(camera), reference, atol=1e-4, rtol=1e-4)
-    assert len(onnx_vit_model(vit).graph.node) <= 10 * vit.config.depth + 12
+    assert len(onnx_vit_model(vit).graph.node) <= 12 * vit.config.depth + 12
 
 
 def test_torch_compile_runtime_matches_eager_at_any_batch(frames):
