@@ -93,7 +93,8 @@ def export_onnx(vit: VisionTransformer, mean: tuple[float, ...], std: tuple[floa
         m = b.node("Gelu", [m], f"{name}.gelu", domain="com.microsoft")
         m = b.node("MatMul", [m, b.constant(f"{name}.mlp.fc2.weight", block.mlp.fc2.weight.t())], f"{name}.fc2")
         if i + 1 < len(vit.blocks):  # the next block's norm1 over this residual sum
-            normed, x = b.residual_layer_norm(m, x, vit.blocks[i + 1].norm1, block.mlp.fc2.bias, f"blocks.{i + 1}.norm1")
+            normed, x = b.residual_layer_norm(m, x, vit.blocks[i + 1].norm1, block.mlp.fc2.bias,
+                                              f"blocks.{i + 1}.norm1")
         else:
             m = b.node("Add", [m, b.constant(f"{name}.mlp.fc2.bias", block.mlp.fc2.bias)], f"{name}.fc2.biased")
             x = b.node("Add", [m, x], "tokens_out")

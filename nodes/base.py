@@ -11,6 +11,7 @@ import ctypes
 import ctypes.util
 import dataclasses
 import faulthandler
+import gc
 import os
 import signal
 import struct
@@ -189,7 +190,8 @@ class CleanUpDeadline:
 
 def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
              executor_type: Callable[[], Executor] = EventsExecutor) -> int:
-    """Init rclpy, build the node, spin until SIGINT/SIGTERM or rclpy shutdown (a node that is done calls
+    """Init rclpy, build the node, freeze what start-up made out of the garbage collector's sight (gc.freeze),
+    spin until SIGINT/SIGTERM or rclpy shutdown (a node that is done calls
     rclpy.try_shutdown()), clean up; ends within CLEAN_UP_DEADLINE_S of a stop signal or of the loop's end
     wherever it hangs (CleanUpDeadline); returns the exit code (0).
     Usage: `sys.exit(run_node(MyNode))`.
@@ -204,6 +206,10 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
     try:
         rclpy.init(args=sys.argv if args is None else args)
         node = node_factory()
+        # What start-up made (modules, the model, rclpy's objects: 300K for the policy node) leaves the cyclic
+        # collector's generations: a full collection scanned it in 170-200 ms, and one came in every 60 s run
+        # of bench/policy_latency.py (with one of 14 ms); frozen, none took over 0.6 ms.
+        gc.freeze()
         executor = executor_type()
         executor.add_node(node)
         while rclpy.ok():

@@ -1,12 +1,13 @@
 """A tiny real node for the node-toolkit and supervisor tests, built on nodes/base.py.
 
-Publishes JSON {"count", "label", "period", "received", "malformed", "pid"} on `count` every `period`
+Publishes JSON {"count", "label", "period", "received", "malformed", "pid", "frozen"} on `count` every `period`
 seconds, and reads sensor_msgs/Image on `images` (a malformed one is counted by the guard, not fatal);
 with `hang_in` it blocks for good where that says.
     python tests/talker_node.py --ros-args -p label:=x -r __ns:=/t
 """
 import ctypes
 import ctypes.util
+import gc
 import json
 import os
 import sys
@@ -53,7 +54,8 @@ class TalkerNode(PrecontrolNode):
         self.count += 1
         self.publisher.publish(String(data=json.dumps({
             "count": self.count, "label": self.config.label, "period": self.config.period,
-            "received": self.received, "malformed": sum(self.malformed_messages.values()), "pid": os.getpid()})))
+            "received": self.received, "malformed": sum(self.malformed_messages.values()), "pid": os.getpid(),
+            "frozen": gc.get_freeze_count()})))
 
     def destroy_node(self):
         if self.config.hang_in == "clean_up":

@@ -55,6 +55,7 @@ def test_parameters_remapping_guard_and_sigint(listener, tmp_path):
         messages = listener.messages["/t1/renamed"]
         assert listener.spin_until(lambda: len(messages) >= 2, timeout=20), "no counts from the talker"
         assert messages[-1]["label"] == "hello" and messages[-1]["period"] == 0.1
+        assert messages[-1]["frozen"] > 10_000, "run_node left start-up's objects to the garbage collector"
         assert messages[-1]["count"] > messages[0]["count"]
 
         images = listener.node.create_publisher(Image, "/t1/images", STEP_QOS)
