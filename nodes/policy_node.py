@@ -137,6 +137,13 @@ class PolicyNodeConfig:
     On this project's 2-core VM, without it the CPU default's latency from image to command was 0.6-2.0 ms
     longer at p50 in seven side-by-side pairs of bench/policy_latency.py runs, and 0.4-5.1 ms at p99 in six
     of them; idle CPUs then draw full power."""
+    realtime_priority: int = 40
+    """SCHED_FIFO priority (1-99) of the threads that take a frame to a command (the command timer's and the
+    encoder's), so that other processes do not preempt them; 0 leaves them to normal scheduling. Below
+    ros2_control's controller manager (50 by default). Needs CAP_SYS_NICE or an rtprio limit (limits.conf, e.g.
+    `@realtime - rtprio 98`); without it the node warns and runs on. On this project's 2-core VM the CPU
+    default's image-to-command p99 was lower with it in six of seven side-by-side pairs of bench/policy_latency.py
+    runs (7.9-11.2 against 8.6-13.8 ms), and the encoder's wall time then equals its CPU time."""
     trace: bool = False
     """Publish ~/trace, a JSON per command: its number, the fraction of a period since the previous one and, for
     the first command from each image, that image's stamp and age (bench/policy_latency.py, the tests);
@@ -161,6 +168,8 @@ class PolicyNode(PrecontrolNode):
             raise ValueError(f"parameter 'status_rate_hz' must be positive, got {cfg.status_rate_hz}")
         if cfg.output not in OUTPUTS:
             raise ValueError(f"parameter 'output' must be one of {OUTPUTS}, got {cfg.output!r}")
+        if not 0 <= cfg.realtime_priority <= 99:
+            raise ValueError(f"parameter 'realtime_priority' must be 0 (off) or 1-99, got {cfg.realtime_priority}")
         self.wakeup_latency_fd = self._hold_wakeup_latency(cfg.cpu_wakeup_latency_us)
         torch.set_num_threads(cfg.torch_threads)
         # Every torch op releases and retakes the GIL; with the encoder thread busy, each retake may wait a whole
@@ -205,6 +214,8 @@ class PolicyNode(PrecontrolNode):
         self.missing_joints: list[str] = []
         self.counts: Counter[str] = Counter()
         self.embed_ms, self.embed_cpu_ms, self.act_ms = deque(maxlen=300), deque(maxlen=300), deque(maxlen=300)
+        # Only now, after the seconds of loading and warm-up; the encoder thread inherits it.
+        self.realtime_priority = self._schedule_realtime(cfg.realtime_priority)
         self.encoder_worker = EncoderWorker(self.bundle.embed, self.on_embedding, self.get_logger())
 
         message_type = Float64MultiArray if cfg.output == "forward_command" else JointTrajectory
@@ -222,6 +233,22 @@ class PolicyNode(PrecontrolNode):
         self.create_service(Trigger, "~/reset", self.on_reset_service)
         self.command_timer = self.create_timer(1.0 / self.rate_hz, lambda: self.command(from_frame=False))
         self.create_timer(1.0 / cfg.status_rate_hz, self.publish_status)
+
+    def _schedule_realtime(self, priority: int) -> int | None:
+        """This thread, and those it starts from now on, under SCHED_FIFO at `priority` -> the priority held, or
+        None."""
+        if priority == 0:
+            return None
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except OSError as error:
+            self.get_logger().warning(
+                f"cannot run the command and encoder threads SCHED_FIFO at priority {priority} ({error}); other "
+                "processes may preempt them between a frame and its command. Give this user an rtprio limit "
+                "(limits.conf) or CAP_SYS_NICE, or set realtime_priority:=0")
+            return None
+        self.get_logger().info(f"command and encoder threads run SCHED_FIFO at priority {priority}")
+        return priority
 
     def _hold_wakeup_latency(self, microseconds: int) -> int | None:
         """The PM QoS request of cpu_wakeup_latency_us (its open file descriptor), or None."""
@@ -453,6 +480,7 @@ class PolicyNode(PrecontrolNode):
             # embed_cpu: the encoder thread's own CPU time, what embed would be on an otherwise idle core.
             "encoder_runtime": self.bundle.encoder.runtime,
             "cpu_wakeup_latency_us": None if self.wakeup_latency_fd is None else self.config.cpu_wakeup_latency_us,
+            "realtime_priority": self.realtime_priority,
             "inference_ms": {"embed": percentiles(self.embed_ms), "embed_cpu": percentiles(self.embed_cpu_ms),
                              "policy": percentiles(self.act_ms)},
             "limit_hits": dict(commander.filter.hits), "counts": {**self.counts, **commander.counts},

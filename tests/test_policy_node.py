@@ -8,6 +8,7 @@ keep an e-stop latched until reset.
 """
 import json
 import os
+import resource
 import struct
 
 import numpy as np
@@ -86,6 +87,15 @@ def test_commands_rate_order_limits_hold_and_estop(graph):
     else:
         assert probe.status["cpu_wakeup_latency_us"] is None
         assert "cannot hold the CPUs' wake-up latency" in (tmp / "policy.log").read_text()
+    # The command and encoder threads run SCHED_FIFO, or the node said why they could not.
+    fifo = [tid for tid in map(int, os.listdir(f"/proc/{policy.pid}/task"))
+            if os.sched_getscheduler(tid) == os.SCHED_FIFO]
+    if os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] >= 40:
+        assert probe.status["realtime_priority"] == 40
+        assert len(fifo) >= 2, "the command and encoder threads are not SCHED_FIFO"
+    else:
+        assert probe.status["realtime_priority"] is None and not fifo
+        assert "cannot run the command and encoder threads SCHED_FIFO" in (tmp / "policy.log").read_text()
 
     # --- running: rate, order, limits (let the arm run into joint 7's lower limit)
     images_before = probe.status["counts"]["images"]
