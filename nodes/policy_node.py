@@ -474,7 +474,8 @@ class PolicyNode(PrecontrolNode):
             "state": commander.state, "reason": commander.reason, "dry_run": self.config.dry_run,
             "mode": "dry-run" if self.config.dry_run else "live",
             "rate_hz": self.rate_hz, "command_joints": list(self.command_joints),
-            "image_age_s": age(None if self.embedded is None else self.embedded.received), "joint_age_s": age(self.joint_time),
+            "image_age_s": age(None if self.embedded is None else self.embedded.received),
+            "joint_age_s": age(self.joint_time),
             "estop_input": commander.gate.estop_input, "estop_latched": commander.gate.estop_reason is not None,
             "estop_publishers": self.count_publishers(self.estop_topic),
             # embed_cpu: the encoder thread's own CPU time, what embed would be on an otherwise idle core.
