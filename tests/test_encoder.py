@@ -147,8 +147,8 @@ def test_onnxruntime_runtime_matches_torch_fp32(frames):
 
 @pytest.mark.parametrize("pool", ["cls", "mean"])
 def test_onnx_graph_is_the_vit_for_any_camera_size(frames, pool):
-    """learner.onnx_vit's hand-built graph (normalisation folded into the patch projection, fused attention and
-    norms) computes the ViT's embedding from uint8 frames, for both poolings and several heads, when frames
+    """learner.onnx_vit's hand-built graph (normalisation folded into the patch projection, fused attention)
+    computes the ViT's embedding from uint8 frames, for both poolings and several heads, when frames
     need cropping and resizing first; and stays small: about twelve nodes a block."""
     torch.manual_seed(1)
     vit = VisionTransformer(ViTConfig(image_size=32, patch_size=8, embed_dim=64, depth=3, num_heads=4, pool=pool))
