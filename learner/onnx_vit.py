@@ -115,9 +115,21 @@ def export_onnx(vit: VisionTransformer, mean: tuple[float, ...], std: tuple[floa
     return model
 
 
+def cpu_has_vnni() -> bool:
+    """Whether this CPU has 8-bit dot-product instructions (AVX-512 VNNI or AVX-VNNI), by /proc/cpuinfo."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return False
+    return "avx512_vnni" in flags or "avx_vnni" in flags
+
+
 def quantized_int8(model: onnx.ModelProto) -> bytes:
     """An export_onnx model with int8 weights for its blocks' products and attention (ONNX Runtime's dynamic
-    quantisation: activations are quantised per call), serialised. The patch projection stays fp32."""
+    quantisation: activations are quantised per call), serialised. The patch projection stays fp32.
+    Without VNNI, ONNX Runtime multiplies uint8 by int8 with AVX2's pmaddubsw, whose 16-bit sums saturate: the
+    random-init encoder's embeddings then erred by 19% on an AMD EPYC (AVX2) here. Weights quantised to 7 bits
+    (reduce_range) cannot saturate it: 1.3% there, as fast; with VNNI the full 8 bits stay (0.8%)."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     patch_nodes = [node.name for node in model.graph.node if PATCH_WEIGHT in node.input]
@@ -129,7 +141,7 @@ def quantized_int8(model: onnx.ModelProto) -> bytes:
         try:
             # DefaultTensorType: ONNX's shape inference does not type com.microsoft ops' outputs.
             quantize_dynamic(model, path, weight_type=QuantType.QInt8, nodes_to_exclude=patch_nodes,
-                             extra_options={"DefaultTensorType": TensorProto.FLOAT})
+                             reduce_range=not cpu_has_vnni(), extra_options={"DefaultTensorType": TensorProto.FLOAT})
         finally:
             quantizer_log.setLevel(level)
         return path.read_bytes()

@@ -118,8 +118,14 @@ class Attention(nn.Module):
 
 
 def fuses_gelu(x: torch.Tensor) -> bool:
-    """Whether Mlp runs fc1 and GELU as one oneDNN op: bf16 CPU inference in eager mode."""
-    return bf16_cpu_inference(x) and not torch.compiler.is_compiling() and torch.backends.mkldnn.is_available()
+    """Whether Mlp runs fc1 and GELU as one oneDNN op: bf16 CPU inference in eager mode, where oneDNN has bf16
+    kernels (AVX-512 or AMX: on an AVX2-only CPU it refuses bf16 and torch's own bf16 linear serves)."""
+    return bf16_cpu_inference(x) and not torch.compiler.is_compiling() and onednn_bf16()
+
+
+def onednn_bf16() -> bool:
+    """Whether oneDNN runs bf16 on this CPU."""
+    return torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
 
 
 class Mlp(nn.Module):

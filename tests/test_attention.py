@@ -87,14 +87,14 @@ def test_kernel_builds_into_the_cache_directory(tmp_path, monkeypatch):
 
 
 def test_mlp_fuses_gelu_in_bf16_inference_only():
-    from learner.vit import Mlp, fuses_gelu
+    from learner.vit import Mlp, fuses_gelu, onednn_bf16
 
     torch.manual_seed(0)
     mlp = Mlp(64, 256).eval()
     x = torch.randn(2, 9, 64)
     with torch.inference_mode():
         exact = mlp(x)
-        assert not fuses_gelu(x) and fuses_gelu(x.bfloat16()) == torch.backends.mkldnn.is_available()
+        assert not fuses_gelu(x) and fuses_gelu(x.bfloat16()) == onednn_bf16()
         fused = mlp.bfloat16()(x.bfloat16()).float()
     assert torch.nn.functional.cosine_similarity(fused.flatten(), exact.flatten(), dim=0) > 0.999
     assert (fused - exact).abs().max() < 0.05 * exact.abs().max()

@@ -170,15 +170,20 @@ def test_torch_compile_runtime_matches_eager_at_any_batch(frames):
         np.testing.assert_allclose(compiled.encode(batch), eager.encode(batch), atol=1e-4, rtol=1e-4)
 
 
-def test_onnxruntime_int8_runtime_stays_close_to_fp32(frames):
+@pytest.mark.parametrize("source", ["default", "random"])
+def test_onnxruntime_int8_runtime_stays_close_to_fp32(frames, source):
     """int8 weights (the policy node's fastest CPU runtime): embeddings of simulator frames within 2% of fp32's,
-    as close as bf16's; fastest_single_frame_encoder measures it beside the other two."""
-    vit = load_encoder("default", precision="fp32", device="cpu").vit
+    as close as bf16's, for the shipped encoder and the random-init one (whose odd activations saturated AVX2's
+    8-bit products: 19% before 7-bit weights on CPUs without VNNI); fastest_single_frame_encoder measures it
+    beside the other two."""
+    vit = load_encoder(source, precision="fp32", device="cpu").vit
     reference = FrozenEncoder(vit, precision="fp32", device="cpu").encode(frames)
     int8 = FrozenEncoder(vit, device="cpu", runtime="onnxruntime-int8").encode(frames)
     error = np.linalg.norm(int8 - reference, axis=1) / np.linalg.norm(reference, axis=1)
     assert np.median(error) < 0.02 and error.max() < 0.05, error
     assert not np.array_equal(int8, reference)  # it is the quantised network, not the fp32 one
+    if source == "random":
+        return
     encoder, timings = fastest_single_frame_encoder(lambda: load_vit("default"), trials=3)
     assert set(timings) == {"torch", "onnxruntime", "onnxruntime-int8"}
     assert encoder.runtime == min(timings, key=timings.get)
