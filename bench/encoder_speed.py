@@ -5,8 +5,11 @@ fraction, the fraction the model's own four linear layers (qkv, proj, fc1, fc2: 
 alone at that batch's M = batch x tokens, timed the same way (linear_fraction_of_peak).
 
     python bench/encoder_speed.py [--configs a,b] [--batches 1,16,64] [--runtimes torch,torch-compile]
-        [--seconds 2] [--threads 2]
-Prints one JSON line (and each row on stderr as it is measured). Figures are medians of repeated timed windows.
+        [--precisions fp32,bf16] [--seconds 2] [--threads 2]
+Precisions default to fp32 and, where the CPU computes bf16 natively (AMX / AVX-512-bf16), bf16: elsewhere torch
+emulates bf16 some 40x slower than fp32, and one 2048x2048 bf16 matmul takes seconds.
+Prints one JSON line (and each row on stderr as it is measured), with the CPU it ran on and, per config, the
+batch-16 row of the precision the encoder picks here ("auto") that came nearest its peak. Figures are medians of repeated timed windows.
 This machine's speed moves by 1.5-3x from minute to minute, so the encoder and the matmul alternate in short
 windows, and fraction_of_peak is the median of the per-pair ratios: each pair saw the same machine.
 """
@@ -20,7 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from learner.encoder import DEFAULT_CONFIG, FrozenEncoder
+from learner.encoder import DEFAULT_CONFIG, FrozenEncoder, native_bf16
 from learner.vit import VIT_CONFIGS, ViTConfig, VisionTransformer
 
 
@@ -77,23 +80,37 @@ def linear_fraction(c: ViTConfig, batch: int, dtype: torch.dtype, seconds: float
     return total_flop / total_s / 1e9 / statistics.median(peaks)
 
 
+def cpu_description(native: bool) -> dict:
+    """The CPU's model name (Linux), torch's vector capability, and whether bf16 is native."""
+    try:
+        names = [line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")]
+    except OSError:
+        names = []
+    return {"model": names[0] if names else "unknown", "capability": torch.backends.cpu.get_cpu_capability(),
+            "native_bf16": native}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--configs", default=f"{DEFAULT_CONFIG},vit_small_patch16_224")
     parser.add_argument("--batches", default="1,16,64")
     parser.add_argument("--runtimes", default="torch,torch-compile", help="FrozenEncoder runtimes (torch ones)")
+    parser.add_argument("--precisions", default=None, help="fp32,bf16 (default: bf16 only where native)")
     parser.add_argument("--seconds", type=float, default=2.0, help="timing per measurement")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
     batches = list(map(int, args.batches.split(",")))
+    native = native_bf16(torch.device("cpu"))
+    precisions = args.precisions.split(",") if args.precisions else ["fp32", "bf16"] if native else ["fp32"]
     results, peaks_seen, bounds = [], {"fp32": [], "bf16": []}, {}
     for name in args.configs.split(","):
         config = VIT_CONFIGS[name]
         images = rng.integers(0, 256, (max(batches), config.image_size, config.image_size, 3), dtype=np.uint8)
         for runtime in args.runtimes.split(","):
-            for precision, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+            for precision in precisions:
+                dtype = {"fp32": torch.float32, "bf16": torch.bfloat16}[precision]
                 torch.manual_seed(0)
                 enc = FrozenEncoder(VisionTransformer(config), precision=precision, device="cpu", runtime=runtime)
                 for batch in batches:
@@ -112,7 +129,13 @@ def main() -> None:
                                     "linear_fraction_of_peak": bounds[name, precision, batch],
                                     "first_call_s": round(first_call_s, 2)})
                     print(json.dumps(results[-1]), file=sys.stderr, flush=True)
-    print(json.dumps({"bench": "encoder_speed", "threads": args.threads,
+    auto = "bf16" if native else "fp32"
+    batch16 = [r for r in results if r["batch"] == 16 and r["precision"] == auto]
+    best = {name: max((r for r in batch16 if r["config"] == name), key=lambda r: r["fraction_of_peak"])
+            for name in {r["config"] for r in batch16}}
+    print(json.dumps({"bench": "encoder_speed", "threads": args.threads, "cpu": cpu_description(native),
+                      "batch16_auto_precision_best": {name: {k: row[k] for k in (
+                          "runtime", "precision", "images_per_s", "fraction_of_peak")} for name, row in best.items()},
                       "matmul_peak_gflop_per_s": {k: {"min": round(min(v), 1), "max": round(max(v), 1)}
                                                   for k, v in peaks_seen.items() if v},
                       "gflop_per_image": {n: round(forward_flops(VIT_CONFIGS[n]) / 1e9, 3)

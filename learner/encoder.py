@@ -74,19 +74,19 @@ def preprocess(images: np.ndarray | torch.Tensor, size: int) -> torch.Tensor:
     return torch.addcmul(_PIXEL_SHIFT, crop_resize_uint8(images, size), _PIXEL_SCALE)
 
 
-def default_dtype(device: torch.device) -> torch.dtype:
-    """bf16 where the hardware computes it natively (AMX / AVX-512-bf16 CPUs, bf16 GPUs), else fp32."""
+def native_bf16(device: torch.device) -> bool:
+    """Whether the hardware computes bf16 natively: AMX / AVX-512-bf16 CPUs, bf16 GPUs. Elsewhere torch emulates
+    it: on an AVX2-only AMD EPYC here a bf16 matmul ran at 1.4 against fp32's 63 GFLOP/s."""
     if device.type == "cuda":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float32
-    capability = torch.backends.cpu.get_cpu_capability()
-    native_bf16 = torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported()
-    return torch.bfloat16 if native_bf16 and capability.startswith("AVX512") else torch.float32
+        return torch.cuda.is_bf16_supported()
+    return ((torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+            and torch.backends.cpu.get_cpu_capability().startswith("AVX512"))
 
 
 class FrozenEncoder:
     """A ViT in eval mode with frozen weights; encode() runs it under inference_mode.
 
-    precision: "auto" (bf16 where native, see default_dtype), "fp32" or "bf16".
+    precision: "auto" (bf16 where native, see native_bf16), "fp32" or "bf16".
     runtime: "torch", or "onnxruntime": the ViT as an ONNX graph of one frame, preprocessing inside
     (learner.onnx_vit, built in memory in a fraction of a second), run by ONNX Runtime on CPU in fp32,
     `threads` threads, one frame per run. That is 2-3x faster than torch for one image at a time (the policy
@@ -113,8 +113,11 @@ class FrozenEncoder:
         if onnx and (self.device.type != "cpu" or precision == "bf16"):
             raise ValueError(f"runtime {runtime!r} runs on CPU from fp32 weights; got device {self.device}, "
                              f"precision {precision!r} (use runtime 'torch' for those)")
-        self.dtype = torch.float32 if onnx else {
-            "auto": default_dtype(self.device), "fp32": torch.float32, "bf16": torch.bfloat16}[precision]
+        bf16 = precision == "bf16" or precision == "auto" and native_bf16(self.device)
+        self.dtype = torch.bfloat16 if bf16 and not onnx else torch.float32
+        if precision == "bf16" and not native_bf16(self.device):
+            warnings.warn(f"precision 'bf16' on a {self.device.type} without native bf16: torch emulates it, about "
+                          "40x slower than fp32 on an AVX2 CPU; precision 'auto' chooses fp32 here", stacklevel=2)
         # The final norm is kept in fp32 before any cast: the policy trains its own copy from it.
         self._final_norm = {k: v.detach().float().clone() for k, v in vit.norm.state_dict().items()}
         self.vit = vit.to(device=self.device, dtype=self.dtype).eval().requires_grad_(False)

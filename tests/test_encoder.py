@@ -66,6 +66,16 @@ def test_bf16_is_faithful_to_fp32(frames):
     assert np.linalg.norm(fp32 - bf16) < 0.05 * np.linalg.norm(fp32)
 
 
+def test_auto_precision_is_bf16_only_where_the_cpu_computes_it():
+    from learner.encoder import native_bf16
+
+    native = native_bf16(torch.device("cpu"))
+    assert load_encoder("random", device="cpu").dtype == (torch.bfloat16 if native else torch.float32)
+    if not native:  # emulated bf16 is tens of times slower than fp32: forcing it is allowed, with a warning
+        with pytest.warns(UserWarning, match="without native bf16"):
+            load_encoder("random", precision="bf16", device="cpu")
+
+
 def test_final_norm_state_is_an_fp32_copy():
     enc = load_encoder("random", precision="bf16")
     state = enc.final_norm_state()
