@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file
 
+from learner.heap import retain_freed_memory
 from learner.vit import VIT_CONFIGS, ViTConfig, VisionTransformer
 
 DEFAULT_CONFIG = "vit_tiny_d6_patch8_64"
@@ -109,6 +110,8 @@ class FrozenEncoder:
         if runtime not in RUNTIMES:
             raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
         self.device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+        if self.device.type == "cpu":
+            retain_freed_memory()  # each pass would fault its activations' pages in again: 1.3-1.7x slower here
         onnx = runtime.startswith("onnxruntime")
         if onnx and (self.device.type != "cpu" or precision == "bf16"):
             raise ValueError(f"runtime {runtime!r} runs on CPU from fp32 weights; got device {self.device}, "

@@ -76,6 +76,21 @@ def test_auto_precision_is_bf16_only_where_the_cpu_computes_it():
             load_encoder("random", precision="bf16", device="cpu")
 
 
+def test_a_batch_encoded_again_reuses_its_memory():
+    """Without learner.heap's settings each batch-16 pass faulted 5,500-9,200 fresh pages (its activations) and
+    ran 1.3-1.7x slower; with them, a handful."""
+    import resource
+
+    enc = load_encoder("random", precision="fp32", device="cpu")
+    batch = np.random.default_rng(0).integers(0, 256, (16, 64, 64, 3), dtype=np.uint8)
+    enc.encode(batch)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(5):
+        enc.encode(batch)
+    faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 5
+    assert faults < 200, f"{faults:.0f} page faults a pass"
+
+
 def test_final_norm_state_is_an_fp32_copy():
     enc = load_encoder("random", precision="bf16")
     state = enc.final_norm_state()
