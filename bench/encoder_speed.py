@@ -9,7 +9,8 @@ alone at that batch's M = batch x tokens, timed the same way (linear_fraction_of
 Precisions default to fp32 and, where the CPU computes bf16 natively (AMX / AVX-512-bf16), bf16: elsewhere torch
 emulates bf16 some 40x slower than fp32, and one 2048x2048 bf16 matmul takes seconds.
 Prints one JSON line (and each row on stderr as it is measured), with the CPU it ran on and, per config, the
-batch-16 row of the precision the encoder picks here ("auto") that came nearest its peak. Figures are medians of repeated timed windows.
+batch-16 row of the precision the encoder picks here ("auto") that came nearest its peak. Figures are medians
+of repeated timed windows.
 This machine's speed moves by 1.5-3x from minute to minute, so the encoder and the matmul alternate in short
 windows, and fraction_of_peak is the median of the per-pair ratios: each pair saw the same machine.
 """
@@ -104,6 +105,8 @@ def main() -> None:
     batches = list(map(int, args.batches.split(",")))
     native = native_bf16(torch.device("cpu"))
     precisions = args.precisions.split(",") if args.precisions else ["fp32", "bf16"] if native else ["fp32"]
+    if not set(precisions) <= {"fp32", "bf16"}:
+        parser.error(f"--precisions takes fp32 and bf16, got {args.precisions!r}")
     results, peaks_seen, bounds = [], {"fp32": [], "bf16": []}, {}
     for name in args.configs.split(","):
         config = VIT_CONFIGS[name]
