@@ -29,6 +29,10 @@ MAX_VELOCITY = 0.5
 MAX_ACCELERATION = 2.0
 MARGIN = 0.03
 IMAGE_TIMEOUT = 1.0   # generous: on a loaded 2-core machine the encoder can fall half a second behind
+# Generous too (the node's default is 0.25 s): in two of four full suites on the AVX2 EPYC, never alone, the
+# node saw no joint state for over 0.25 s once while running, held for one period, and ran on. That hold is
+# right; this test is about holding when the camera stops (test_safety covers stale joint states).
+JOINT_TIMEOUT = 1.0
 HOME = {"panda_joint4": -2.098, "panda_joint7": -2.356}
 BIAS = [0.0, 0.0, 0.0, 3.0, 0.0, 0.0, -3.0, 0.0, 0.0]   # joint 4 up, joint 7 down, at full speed
 
@@ -41,7 +45,8 @@ def graph(tmp_path_factory):
     policy = start_policy_node(bundle, tmp / "policy.log", f"command_joints:=[{', '.join(CONTROLLER)}]",
                                f"rate_hz:={RATE}", f"max_velocity:={MAX_VELOCITY}",
                                f"max_acceleration:={MAX_ACCELERATION}", f"limit_margin:={MARGIN}",
-                               f"image_timeout:={IMAGE_TIMEOUT}", "status_rate_hz:=10.0",
+                               f"image_timeout:={IMAGE_TIMEOUT}", f"joint_timeout:={JOINT_TIMEOUT}",
+                               "status_rate_hz:=10.0",
                                "require_arming:=false", "trace:=true")
     probe = Probe()
     probe.traces = probe.record(String, "/policy/trace", QoSProfile(depth=1000))
