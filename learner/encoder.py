@@ -116,9 +116,10 @@ class FrozenEncoder:
         if onnx and (self.device.type != "cpu" or precision == "bf16"):
             raise ValueError(f"runtime {runtime!r} runs on CPU from fp32 weights; got device {self.device}, "
                              f"precision {precision!r} (use runtime 'torch' for those)")
-        bf16 = precision == "bf16" or precision == "auto" and native_bf16(self.device)
-        self.dtype = torch.bfloat16 if bf16 and not onnx else torch.float32
-        if precision == "bf16" and not native_bf16(self.device):
+        native = native_bf16(self.device)
+        self.dtype = torch.bfloat16 if (precision == "bf16" or precision == "auto" and native) and not onnx \
+            else torch.float32
+        if precision == "bf16" and not native:
             warnings.warn(f"precision 'bf16' on a {self.device.type} without native bf16: torch emulates it, about "
                           "40x slower than fp32 on an AVX2 CPU; precision 'auto' chooses fp32 here", stacklevel=2)
         # The final norm is kept in fp32 before any cast: the policy trains its own copy from it.

@@ -28,5 +28,5 @@ def retain_freed_memory() -> bool:
             _retained = bool(libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_MAX)
                              and libc.mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD))
         except (OSError, AttributeError):  # not glibc (musl, macOS): nothing to set
-            _retained = False
+            pass
     return _retained
