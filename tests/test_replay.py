@@ -19,6 +19,7 @@ from bag.writer import BagWriter, Topic
 ROOT = Path(__file__).resolve().parents[1]
 TYPES = get_typestore(Stores.ROS2_JAZZY)
 N, PERIOD_NS = 20, 50_000_000
+TIMED_N = 80  # the timing test's bag: 4 s at rate 1, long enough that one stall of the machine delays few messages
 T0 = 1_700_000_000_000_000_000
 
 # Prints one JSON line per message heard: topic, receive time (monotonic s), value.
@@ -152,20 +153,33 @@ def heard(lines: list, topic: str) -> list:
     return [(t, v) for name, t, v in lines if name == topic]
 
 
+@pytest.fixture(scope="module")
+def timed_bag(tmp_path_factory) -> Path:
+    """/joint_states alone, TIMED_N messages 50 ms apart."""
+    path = tmp_path_factory.mktemp("timed") / "bag"
+    with BagWriter(path) as w:
+        w.add_topic(Topic("/joint_states", "sensor_msgs/msg/JointState"))
+        for i in range(TIMED_N):
+            w.write("/joint_states", joint_state(i), T0 + i * PERIOD_NS)
+    return path
+
+
 @pytest.mark.parametrize("rate", [1.0, 2.0])
-def test_replay_keeps_the_recorded_timing(tmp_path, our_bag, rate):
-    lines = play_and_listen(tmp_path, our_bag, ["/joint_states"], ["--rate", str(rate)])
+def test_replay_keeps_the_recorded_timing(tmp_path, timed_bag, rate):
+    lines = play_and_listen(tmp_path, timed_bag, ["/joint_states"], ["--rate", str(rate)])
     got = heard(lines, "/joint_states")
-    assert [v for _, v in got] == [[float(i)] for i in range(N)]
+    assert [v for _, v in got] == [[float(i)] for i in range(TIMED_N)]
     times = np.array([t for t, _ in got])
     period = PERIOD_NS / 1e9 / rate
-    # Each message at its own time: arrival minus schedule is one constant (the latency) up to jitter. On this
-    # shared 2-core machine a stall of the listener or the player delays a few deliveries by up to ~0.2 s
-    # (measured), so the bound is on 3/4 of them, and the spacing is the Theil-Sen slope (median over pairs).
-    lateness = times - period * np.arange(N)
-    deviation = np.abs(lateness - np.median(lateness))
-    assert np.percentile(deviation, 75) < 0.02, np.round(deviation, 3)
-    i, j = np.triu_indices(N, 1)
+    # Each message at its own time: arrival minus schedule is one constant (the latency) up to jitter. A stall of
+    # the listener or the player (up to 0.31 s measured on these shared 2-core VMs; the player then sends what is
+    # due at once) only makes messages late, so: most are on time, none is early, and the spacing is the
+    # Theil-Sen slope (median over pairs). A player that ignores the schedule or the rate sends early ones.
+    lateness = times - period * np.arange(TIMED_N)
+    deviation = lateness - np.median(lateness)
+    assert np.percentile(np.abs(deviation), 60) < 0.02, np.round(deviation, 3)
+    assert deviation.min() > -0.02, np.round(deviation, 3)
+    i, j = np.triu_indices(TIMED_N, 1)
     slope = np.median((times[j] - times[i]) / (j - i))
     assert abs(slope - period) < 0.03 * period, (slope, np.round(np.diff(times), 3))
 
