@@ -27,14 +27,16 @@ def test_ready_within_expects_the_next_frame_by_the_camera_rhythm():
     worker = EncoderWorker(lambda pixels, bgr: np.zeros(4, np.float32), lambda e, s, c: embedded.append(e), None)
     try:
         assert not worker.ready_within(1.0)  # no frame yet: no rhythm to go by
-        submit_camera(worker, 0.1, time.monotonic())  # a 10 Hz camera, its last frame just now
+        # A camera every 2 s, its last frame just now (slow, so that a stall of this shared machine between
+        # these lines, up to 0.3 s measured, does not change the answers).
+        submit_camera(worker, 2.0, time.monotonic())
         assert settled(worker) and embedded
-        # The next frame is due 0.1 s after the last one: within 0.15 s, not within 0.05 s.
-        assert worker.ready_within(0.15)
-        assert not worker.ready_within(0.05)
-        assert not worker.ready_within(0.15, by_rhythm=False)  # nothing in the encoder
-        submit_camera(worker, 0.1, time.monotonic() - 0.2)  # its last frame two intervals ago: it has stopped
-        assert settled(worker)
+        # The next frame is due 2 s after the last one: within 3 s, not within 1 s.
+        assert worker.ready_within(3.0)
         assert not worker.ready_within(1.0)
+        assert not worker.ready_within(3.0, by_rhythm=False)  # nothing in the encoder
+        submit_camera(worker, 2.0, time.monotonic() - 4.0)  # its last frame two intervals ago: it has stopped
+        assert settled(worker)
+        assert not worker.ready_within(10.0)
     finally:
         worker.close()

@@ -118,12 +118,15 @@ def test_image_from_cdr_refuses_malformed_bytes():
 def test_image_conversion_is_fast():
     pixels = rng.integers(0, 256, (224, 224, 3), dtype=np.uint8)
     numpy_to_image(pixels)
-    start = time.perf_counter()
+    seconds = []
     for _ in range(100):
+        start = time.perf_counter()
         back = image_to_numpy(numpy_to_image(pixels))
-    per_round_trip = (time.perf_counter() - start) / 100
+        seconds.append(time.perf_counter() - start)
     assert back.shape == pixels.shape
-    assert per_round_trip < 0.5e-3, f"224x224 rgb8 round trip took {per_round_trip * 1e6:.0f} us"
+    # The median: a stall of this shared machine (up to 0.3 s measured) would dominate a mean of 100.
+    per_round_trip = float(np.median(seconds))
+    assert per_round_trip < 0.5e-3, f"224x224 rgb8 round trip took {per_round_trip * 1e6:.0f} us (median)"
 
 
 def test_joint_state_by_name():

@@ -71,9 +71,10 @@ def limits(meta):
 
 def assert_holding_measured(probe: Probe, since: float):
     """Every command after `since` equals the stand-in's measured positions (controller order), unchanging."""
-    probe.spin_for(0.5)
+    probe.spin_for(1.0)
     held = probe.commands_since(since)
-    assert len(held) >= 0.5 * RATE * 0.8, f"only {len(held)} hold commands in 0.5 s"
+    # Half the periods: a stall of this shared machine (up to 0.3 s measured) skips some.
+    assert len(held) >= 1.0 * RATE * 0.5, f"only {len(held)} hold commands in 1 s"
     assert all(np.array_equal(c, held[0]) for c in held), "hold commands change"
     np.testing.assert_array_equal(held[-1], probe.measured(CONTROLLER))
 
@@ -156,7 +157,8 @@ def test_commands_rate_order_limits_hold_and_estop(graph):
     probe.spin_for(0.3)  # the status can overtake the first hold commands
     first_still = next(t for (t, c), (_, prev) in zip(probe.commands[1:], probe.commands)
                        if t > stopped and np.array_equal(c, prev))
-    assert first_still - stopped <= IMAGE_TIMEOUT + 0.35, f"hold began {first_still - stopped:.2f} s after the stop"
+    # The timeout, a command period, and one stall of this shared machine (up to 0.3 s measured).
+    assert first_still - stopped <= IMAGE_TIMEOUT + 0.6, f"hold began {first_still - stopped:.2f} s after the stop"
     assert_holding_measured(probe, probe.commands[-1][0])
 
     # --- camera back: resumes by itself, from the held position
