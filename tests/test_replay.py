@@ -172,8 +172,8 @@ def test_replay_keeps_the_recorded_timing(tmp_path, timed_bag, rate):
     times = np.array([t for t, _ in got])
     period = PERIOD_NS / 1e9 / rate
     # Each message at its own time: arrival minus schedule is one constant (the latency) up to jitter. A stall of
-    # the listener or the player (up to 0.31 s measured on these shared 2-core VMs; the player then sends what is
-    # due at once) only makes messages late, so: most are on time, none is early, and the spacing is the
+    # the listener or the player (up to 0.31 s measured on these shared 2-core VMs; what fell due meanwhile then
+    # arrives at once) only makes messages late, so: most are on time, none is early, and the spacing is the
     # Theil-Sen slope (median over pairs). A player that ignores the schedule or the rate sends early ones.
     lateness = times - period * np.arange(TIMED_N)
     deviation = lateness - np.median(lateness)
