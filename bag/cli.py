@@ -34,6 +34,8 @@ def main(argv=None) -> int:
                    help="wait paused; resume with the /player/resume service (std_srvs/Trigger) or SIGUSR1")
     p.add_argument("--clock", type=float, default=0.0, metavar="HZ", help="publish /clock at HZ (0: no /clock)")
     p.add_argument("-d", "--delay", type=float, default=0.0, help="seconds to wait before the first message")
+    p.add_argument("--wait-for-subscribers", action="store_true",
+                   help="wait for at least one subscriber on each played topic before publishing (then --delay)")
     p.add_argument("--qos-profile-overrides-path", type=Path, metavar="YAML",
                    help="topic -> QoS fields to play with instead of the recorded ones, as for ros2 bag play")
 
@@ -65,7 +67,8 @@ def main(argv=None) -> int:
             n = play(args.bag, PlayConfig(rate=args.rate, loop=args.loop, topics=args.topics, exclude=args.exclude,
                                           remap=_remaps(args.remap), start_offset_s=args.start_offset,
                                           duration_s=args.duration, start_paused=args.start_paused,
-                                          clock_hz=args.clock, qos_overrides=overrides or {}, delay_s=args.delay))
+                                          clock_hz=args.clock, qos_overrides=overrides or {}, delay_s=args.delay,
+                                          wait_for_subscribers=args.wait_for_subscribers))
         except ValueError as error:  # a topic not in the bag, a QoS override that makes no sense
             raise SystemExit(f"precontrol-bag play: {error}") from None
         print(f"published {n} messages", file=sys.stderr)

@@ -48,6 +48,9 @@ class PlayConfig:
     qos_overrides: dict[str, dict] = field(default_factory=dict)
     """Recorded topic name -> QoS fields to use instead of the recorded ones (rosbag2's YAML names, e.g.
     {"durability": "volatile", "depth": 5}), as `ros2 bag play --qos-profile-overrides-path` takes them."""
+    wait_for_subscribers: bool = False
+    """Before the first message (and `delay_s`), wait until every played topic has a matched subscriber, as
+    ROS 1's `rosbag play --wait-for-subscribers`: for replaying into nodes that are still starting."""
     delay_s: float = 0.0
     """Wait this long after creating the publishers, so that subscribers can match before the first message."""
     progress_period_s: float = 5.0
@@ -180,8 +183,25 @@ class Player(Node):
         for publisher in self.publishers_by_topic.values():
             publisher.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))
 
+    def _wait_for_subscribers(self) -> bool:
+        """Wait until every publisher has matched a subscriber, naming those still waiting every progress
+        period; False if rclpy was shut down meanwhile."""
+        next_report = time.monotonic()
+        while rclpy.ok():
+            waiting = sorted(self.config.remap.get(name, name) for name, publisher in self.publishers_by_topic.items()
+                             if publisher.get_subscription_count() == 0)
+            if not waiting:
+                return True
+            if time.monotonic() >= next_report:
+                print(f"[play] waiting for subscribers on {', '.join(waiting)}", file=sys.stderr, flush=True)
+                next_report = time.monotonic() + (self.config.progress_period_s or 5.0)
+            time.sleep(0.05)
+        return False
+
     def play(self):
         """Play once (or until interrupted with `loop`); returns the number of messages published."""
+        if self.config.wait_for_subscribers and not self._wait_for_subscribers():
+            return self.published
         self._next_clock = time.monotonic()
         self._next_progress = time.monotonic() + self.config.progress_period_s
         if self.config.delay_s > 0:

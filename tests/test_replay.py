@@ -240,6 +240,25 @@ def test_resume_service_and_loop(tmp_path, our_bag):
     assert values[:8] == [0.0, 1.0, 2.0, 3.0] * 2
 
 
+def test_wait_for_subscribers_holds_playback_until_a_subscriber_matches(tmp_path, our_bag):
+    env = ros_env(tmp_path)
+    player = subprocess.Popen([sys.executable, "-m", "bag.cli", "play", str(our_bag), "--topics", "/joint_states",
+                               "--wait-for-subscribers", "--delay", "0.5"],
+                              cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)  # the bag lasts 1 s: without waiting, it would have played to nobody by now
+    assert player.poll() is None, player.communicate()[1]
+    listener = subprocess.Popen([sys.executable, "-c", LISTENER, "/joint_states"], cwd=ROOT, env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    _, err = player.communicate(timeout=60)
+    assert player.returncode == 0, err
+    time.sleep(0.3)
+    listener.send_signal(signal.SIGINT)
+    out, _ = listener.communicate(timeout=15)
+    lines = [json.loads(line) for line in out.splitlines() if line.strip()]
+    assert [v for _, v in heard(lines, "/joint_states")] == [[float(i)] for i in range(N)]
+    assert "waiting for subscribers on /joint_states" in err
+
+
 def test_start_offset(tmp_path, our_bag):
     lines = play_and_listen(tmp_path, our_bag, ["/joint_states"], ["--start-offset", "0.5", "--topics", "/joint_states"])
     assert [v for _, v in heard(lines, "/joint_states")] == [[float(i)] for i in range(10, N)]

@@ -57,20 +57,26 @@ def test_replayed_images_and_steps_reproduce_the_recorded_actions(tmp_path):
     recorded = recorded_actions(run_dir / "bag")
     assert len(recorded) >= STEPS and {v for v, _ in recorded.values()} == {0}, sorted(recorded)
 
+    # The replay records the actions alone, so that the player's subscribers are the encoder and the actor.
+    data["parameters"]["recorder"] = {"all_topics": False,
+                                      "topics": ["/sim0/actions:precontrol_interfaces/msg/ActionBatch"]}
+    replay_config = tmp_path / "replay.json"
+    replay_config.write_text(json.dumps(data))
     env = {k: v for k, v in os.environ.items() if k != "_ROS_WHEELS_BOOTSTRAP_COMPLETE"}
     replay = subprocess.Popen(
-        [sys.executable, "-m", "deploy.supervisor", "--config", str(config), "--run-dir", str(replay_dir),
+        [sys.executable, "-m", "deploy.supervisor", "--config", str(replay_config), "--run-dir", str(replay_dir),
          "--only", "encoder", "actor", "recorder", "--set", f"weights_key_file={run_dir / 'weights.key'}"],
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ready = lambda: log_says(replay_dir / "logs/actor0.log", "waiting for policy weights") and \
         log_says(replay_dir / "logs/encoder.log", "serving") and log_says(replay_dir / "logs/recorder.log", "recording")
     assert wait_for(ready, timeout=120), finish_now(replay)
-    time.sleep(3.0)  # discovery between the player and the fresh nodes
     # Half speed: each step's images reach the encoder as one batch, as in the run (lock step), so the
-    # batched forward pass has the same shape and gives the same bits.
+    # batched forward pass has the same shape and gives the same bits. Discovery between the player and the
+    # fresh nodes took over 4 s once under load (the weights came late and 36 steps went unanswered): the player
+    # waits until the encoder and the actor have matched, then 1 s more for their side of the match.
     play = subprocess.run([sys.executable, "-m", "bag.cli", "play", str(run_dir / "bag"), "--rate", "0.5",
-                           "--delay", "1", "--topics", *PLAYED], cwd=REPO, env=env, capture_output=True,
-                          text=True, timeout=240)
+                           "--wait-for-subscribers", "--delay", "1", "--topics", *PLAYED], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=240)
     assert play.returncode == 0, play.stderr
     time.sleep(2.0)
     finish_now(replay)
