@@ -128,13 +128,16 @@ class ActorNode(PrecontrolNode):
 
     def apply_weights(self) -> None:
         weights, self.pending_weights = self.pending_weights, None
-        if self.policy is None or self.policy.spec != weights.spec:
+        first = self.policy is None
+        if first or self.policy.spec != weights.spec:
             self.policy = ActorCritic(weights.spec).eval()
             self.chunk = None
         self.policy.load_state_dict(weights.state_dict)  # strict: a missing or extra tensor raises
         self.policy_config, self.version = weights.config, weights.version
         self.chunks_this_version = 0
         self.diagnostics.count("weights_applied")
+        if first:
+            self.get_logger().info(f"{self.config.actor_id}: policy version {self.version} received; acting")
         self.diagnostics.set("policy_version", self.version)
         self.diagnostics.sample("weights_apply_latency_s", (time.time_ns() - weights.published_ns) / 1e9)
 

@@ -2,8 +2,8 @@
 
 The run (real supervisor, sim node rendering 64x64, the shipped MAE encoder, a deterministic actor, the
 recorder on every topic) holds one policy version throughout. `precontrol-bag play` then republishes the
-run's images and env steps (the joint states the actor consumes, as proprio) and its latched policy weights
-into a fresh encoder node and actor node of the same configuration, started alone with --only; their
+run's latched policy weights, and after them its images and env steps (the joint states the actor consumes,
+as proprio), into a fresh encoder node and actor node of the same configuration, started alone with --only; their
 actions, recorded by a fresh recorder, must equal the original run's byte for byte, step for step.
 """
 import json
@@ -23,7 +23,7 @@ from test_graph import diagnostics, finish, small_graph, start, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 60
-PLAYED = ["/sim0/images", "/sim0/env_step", "/precontrol/policy_weights"]
+PLAYED = ["/sim0/images", "/sim0/env_step"]
 
 
 def recorded_actions(bag: Path) -> dict[int, tuple[int, bytes]]:
@@ -70,13 +70,19 @@ def test_replayed_images_and_steps_reproduce_the_recorded_actions(tmp_path):
     ready = lambda: log_says(replay_dir / "logs/actor0.log", "waiting for policy weights") and \
         log_says(replay_dir / "logs/encoder.log", "serving") and log_says(replay_dir / "logs/recorder.log", "recording")
     assert wait_for(ready, timeout=120), finish_now(replay)
+    # The weights first: the run's recorder found their latched topic by graph polling and logged them when
+    # they reached it, which can be after the steps the actor answered with them (it was once, by 1.1 s, and
+    # the replay then left 36 steps unanswered). Fast: they are one message.
+    player = [sys.executable, "-m", "bag.cli", "play", str(run_dir / "bag"), "--wait-for-subscribers", "--delay", "1"]
+    weights = subprocess.run([*player, "--rate", "100", "--topics", "/precontrol/policy_weights"], cwd=REPO, env=env,
+                             capture_output=True, text=True, timeout=120)
+    assert weights.returncode == 0, weights.stderr
+    assert wait_for(lambda: log_says(replay_dir / "logs/actor0.log", "received; acting"), timeout=30), weights.stderr
     # Half speed: each step's images reach the encoder as one batch, as in the run (lock step), so the
-    # batched forward pass has the same shape and gives the same bits. Discovery between the player and the
-    # fresh nodes took over 4 s once under load (the weights came late and 36 steps went unanswered): the player
-    # waits until the encoder and the actor have matched, then 1 s more for their side of the match.
-    play = subprocess.run([sys.executable, "-m", "bag.cli", "play", str(run_dir / "bag"), "--rate", "0.5",
-                           "--wait-for-subscribers", "--delay", "1", "--topics", *PLAYED], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=240)
+    # batched forward pass has the same shape and gives the same bits. The player waits until the encoder and
+    # the actor have matched its publishers, then 1 s more for their side of the match.
+    play = subprocess.run([*player, "--rate", "0.5", "--topics", *PLAYED], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=240)
     assert play.returncode == 0, play.stderr
     time.sleep(2.0)
     finish_now(replay)
