@@ -97,6 +97,16 @@ def has_exited(popen: subprocess.Popen) -> bool:
     return True
 
 
+def say(text: str) -> None:
+    """Write to the terminal, if there still is one: a closed stdout (the pipe's reader gone) must not end
+    supervision; events.jsonl and the logs keep the record."""
+    try:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    except BrokenPipeError:  # from now on to /dev/null, which also lets the exit's final flush succeed
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
 class Supervisor:
     def __init__(self, processes: dict[str, list[str]], run_dir: Path, env: dict[str, str],
                  restart: RestartPolicy, stop_timeout_s: float, finish_with: list[str] = (), echo: list[str] = ()):
@@ -113,8 +123,8 @@ class Supervisor:
                   **details}
         with open(self.run_dir / "events.jsonl", "a") as events:
             events.write(json.dumps(record) + "\n")
-        print(f"[supervisor] {event} {process.name if process else ''} "
-              f"{' '.join(f'{k}={v}' for k, v in details.items())}", flush=True)
+        say(f"[supervisor] {event} {process.name if process else ''} "
+            f"{' '.join(f'{k}={v}' for k, v in details.items())}\n")
 
     def start(self, process: Process) -> None:
         with open(self.run_dir / "logs" / f"{process.name}.log", "ab") as log:
@@ -152,28 +162,33 @@ class Supervisor:
         return True
 
     def run(self) -> int:
-        """Supervise until stopped (0), all processes finished (0) or one gave up (1)."""
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        """Supervise until stopped (0), all processes finished (0) or one gave up (1). SIGHUP (the terminal or
+        ssh session gone) stops like SIGINT and SIGTERM: the children run in sessions of their own, so nothing
+        else would stop them. Whatever ends the loop, even an error, the children are stopped."""
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             signal.signal(sig, self.request_stop)
-        for process in self.processes:
-            self.start(process)
-        healthy = True
-        while not self.stop_requested and healthy:
-            now = time.monotonic()
+        healthy, reason = True, "error"
+        try:
             for process in self.processes:
-                if process.popen is not None and has_exited(process.popen):
-                    healthy = self.on_exit(process, process.popen.returncode) and healthy
-                elif process.restart_at is not None and now >= process.restart_at:
-                    self.start(process)
-            if all(process.finished for process in self.processes):
-                break
-            if any(p.finished and (p.name in self.finish_with or role_of(p.name) in self.finish_with)
-                   for p in self.processes):
-                self.event("finished", reason="a finish_with process is done")
-                break
-            self.echo_logs()
-            time.sleep(POLL_S)
-        self.stop_all("signal" if self.stop_requested else "end")
+                self.start(process)
+            while not self.stop_requested and healthy:
+                now = time.monotonic()
+                for process in self.processes:
+                    if process.popen is not None and has_exited(process.popen):
+                        healthy = self.on_exit(process, process.popen.returncode) and healthy
+                    elif process.restart_at is not None and now >= process.restart_at:
+                        self.start(process)
+                if all(process.finished for process in self.processes):
+                    break
+                if any(p.finished and (p.name in self.finish_with or role_of(p.name) in self.finish_with)
+                       for p in self.processes):
+                    self.event("finished", reason="a finish_with process is done")
+                    break
+                self.echo_logs()
+                time.sleep(POLL_S)
+            reason = "signal" if self.stop_requested else "end"
+        finally:
+            self.stop_all(reason)
         self.echo_logs()
         return 0 if healthy else 1
 
@@ -188,8 +203,7 @@ class Supervisor:
                 text = log.read()
             end = text.rfind(b"\n") + 1  # whole lines only
             if end:
-                sys.stdout.write(text[:end].decode(errors="replace"))
-                sys.stdout.flush()
+                say(text[:end].decode(errors="replace"))
                 self.echo[name] = offset + end
 
     def request_stop(self, signum, frame) -> None:

@@ -222,3 +222,23 @@ def test_a_crashed_process_takes_its_workers_along(tmp_path):
                 if line.startswith("worker"))
     worker_pid = int(line.split()[1])
     assert wait_for(lambda: not alive(worker_pid), timeout=5), "the crashed process's worker still runs"
+
+
+def test_a_closed_terminal_pipe_does_not_end_supervision_and_sighup_stops_all(tmp_path):
+    """The supervisor's stdout read by a pipe that goes away (`| head`, a dead parent) once made it die at its
+    next line, leaving its children (sessions of their own) running with no one to stop them."""
+    config = write_config(tmp_path, processes={"sleeper": SLEEPER, "crasher": ["{python}", "-c", "exit(3)"]},
+                          restart={"max_restarts": 1000, "backoff_s": 0.2, "max_backoff_s": 0.2})
+    run_dir = tmp_path / "run"
+    supervisor = start_supervisor(config, run_dir)
+    assert wait_for(lambda: any(e["event"] == "start" and e["process"] == "sleeper" for e in events(run_dir)), 30)
+    sleeper = next(e["pid"] for e in events(run_dir) if e["event"] == "start" and e["process"] == "sleeper")
+    supervisor.stdout.close()  # the reader goes; the crasher's restarts keep the supervisor writing
+    starts = lambda: sum(e["event"] == "start" and e["process"] == "crasher" for e in events(run_dir))
+    seen = starts()
+    assert wait_for(lambda: starts() >= seen + 5, timeout=30), "supervision ended with its terminal pipe"
+    assert supervisor.poll() is None and alive(sleeper)
+    supervisor.send_signal(signal.SIGHUP)
+    assert supervisor.wait(timeout=20) == 0
+    assert wait_for(lambda: not alive(sleeper), timeout=5), "SIGHUP left a child running"
+    assert [e["reason"] for e in events(run_dir) if e["event"] == "stop"] == ["signal"]
