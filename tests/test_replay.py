@@ -1,5 +1,6 @@
 """precontrol-bag play in its own process over real DDS, heard by a listener process: timing at rates 1 and 2,
-topic filters and remapping, /clock, start paused + SIGUSR1, and a bag written by rosbags (another tool)."""
+topic filters and remapping, /clock, start paused + SIGUSR1, waiting for subscribers, and a bag written by
+rosbags (another tool)."""
 import json
 import os
 import signal
