@@ -144,10 +144,15 @@ def play_and_listen(tmp_path: Path, bag: Path, listen: list[str], play_args: lis
         player.send_signal(signal.SIGINT)
     _, err = player.communicate(timeout=60)
     assert player.returncode == 0, err
+    return lines + stop_listener(listener)
+
+
+def stop_listener(listener: subprocess.Popen) -> list:
+    """SIGINT the listener once the last deliveries are in; returns its lines not read yet."""
     time.sleep(0.3)
     listener.send_signal(signal.SIGINT)
     out, _ = listener.communicate(timeout=15)
-    return lines + [json.loads(line) for line in out.splitlines() if line.strip()]
+    return [json.loads(line) for line in out.splitlines() if line.strip()]
 
 
 def heard(lines: list, topic: str) -> list:
@@ -252,11 +257,7 @@ def test_wait_for_subscribers_holds_playback_until_a_subscriber_matches(tmp_path
                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     _, err = player.communicate(timeout=60)
     assert player.returncode == 0, err
-    time.sleep(0.3)
-    listener.send_signal(signal.SIGINT)
-    out, _ = listener.communicate(timeout=15)
-    lines = [json.loads(line) for line in out.splitlines() if line.strip()]
-    assert [v for _, v in heard(lines, "/joint_states")] == [[float(i)] for i in range(N)]
+    assert [v for _, v in heard(stop_listener(listener), "/joint_states")] == [[float(i)] for i in range(N)]
     assert "waiting for subscribers on /joint_states" in err
 
 
