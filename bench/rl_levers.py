@@ -38,8 +38,17 @@ LEVERS = {
     "lr-1e-4": ["--learning-rate", "1e-4"],
     "map-lr-3e-4": ["--pooling", "map", "--learning-rate", "3e-4"],
     "map-lr-1e-4": ["--pooling", "map", "--learning-rate", "1e-4"],
+    "std-0.3": ["--init-std", "0.3"],
+    "lr-3e-4-std-0.3": ["--learning-rate", "3e-4", "--init-std", "0.3"],
+    "lr-1e-4-std-0.3": ["--learning-rate", "1e-4", "--init-std", "0.3"],
+    "map-std-0.3": ["--pooling", "map", "--init-std", "0.3"],
+    "oracle": ["--obs-kind", "oracle"],
+    "oracle-lr-1e-4": ["--obs-kind", "oracle", "--learning-rate", "1e-4"],
+    "oracle-std-0.3": ["--obs-kind", "oracle", "--init-std", "0.3"],
 }
-"""Lever name -> precontrol-train flags added to the shared ones; "baseline" is today's configuration."""
+"""Lever name -> precontrol-train flags added to the shared ones (a repeated flag's last value wins); "baseline" is
+today's configuration. The oracle levers see the state vector instead of pixels: PPO's own speed on the task,
+without the encoder, at the same budget and batch shape."""
 SHARED = [
     "--task", "FrankaReach", "--obs-kind", "pixels", "--encoder", "default",
     "--num-envs", "32", "--horizon", "32", "--torch-threads", "1", "--update-threads", "1",

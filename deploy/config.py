@@ -46,8 +46,8 @@ class RestartPolicy:
 
 @dataclass
 class RunConfig(PolicySetup):
-    """One run of the actor-learner graph. task, obs_kind and encoder (learner.rl.config.PolicySetup) go to every
-    node that needs them; `learner` and `parameters` are checked against the nodes' parameters
+    """One run of the actor-learner graph. task, obs_kind, encoder and init_std (learner.rl.config.PolicySetup) go
+    to every node that needs them; `learner` and `parameters` are checked against the nodes' parameters
     (nodes.parameters) when the file is loaded."""
 
     name: str = ""
@@ -201,6 +201,7 @@ def run_processes(config: RunConfig) -> dict[str, list[str]]:
                 "task": config.task,
                 "obs_kind": config.obs_kind,
                 "encoder": config.encoder,
+                "init_std": config.init_std,
                 "image_size": config.image_size,
                 "seed": config.seed,
                 **config.learner,

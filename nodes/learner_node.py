@@ -198,10 +198,14 @@ class LearnerNode(PrecontrolNode[LearnerNodeConfig]):
         c = self.config
         layout = EnvLayout.of(EnvConfig(task=c.task, image_size=0))
         if c.obs_kind == "oracle":
-            return ActorCriticSpec("oracle", layout.action_dim, state_dim=layout.state_dim)
+            return ActorCriticSpec("oracle", layout.action_dim, state_dim=layout.state_dim, init_std=c.init_std)
         assert self.encoder is not None  # loaded for the pixel observations
         return ActorCriticSpec(
-            "pixels", layout.action_dim, embed_dim=self.encoder.embed_dim, proprio_dim=layout.proprio_dim
+            "pixels",
+            layout.action_dim,
+            embed_dim=self.encoder.embed_dim,
+            proprio_dim=layout.proprio_dim,
+            init_std=c.init_std,
         )
 
     def publish_weights(self) -> None:

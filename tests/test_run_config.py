@@ -52,6 +52,12 @@ def test_the_learner_table_takes_ppo_and_learner_fields():
     assert ros_parameters(run_processes(config)["learner"])["learning_rate"] == "0.0005"
 
 
+def test_the_policy_init_std_reaches_the_learner_and_a_bad_one_is_refused():
+    assert ros_parameters(run_processes(run_config_from_dict({"init_std": 0.3}))["learner"])["init_std"] == "0.3"
+    with pytest.raises(ValueError, match="init_std"):
+        run_config_from_dict({"init_std": 0.0})
+
+
 def test_the_shared_fields_have_one_default_everywhere():
     """The trainer, the learner node and a run config build on the same classes, with no default overridden."""
     for base, configs in (

@@ -54,6 +54,8 @@ def test_trainer_runs_frankareach_and_writes_its_records(tmp_path, capsys):
             "1",
             "--num-minibatches",
             "2",
+            "--init-std",
+            "0.3",
             "--run-dir",
             str(run_dir),
         ]
@@ -83,7 +85,7 @@ def test_trainer_runs_frankareach_and_writes_its_records(tmp_path, capsys):
     config = json.loads((run_dir / "config.json").read_text())
     assert config["ppo"]["num_iterations"] == 2 and config["ppo"]["value_coef"] == 2.0
     policy = load_policy(run_dir / "checkpoints" / "iter_000002")
-    assert policy.spec.state_dim == 27 and policy.spec.action_dim == 9
+    assert policy.spec.state_dim == 27 and policy.spec.action_dim == 9 and policy.spec.init_std == 0.3
     evaluate_main(
         [str(run_dir / "checkpoints" / "iter_000002"), "--episodes", "2", "--num-envs", "2", "--num-workers", "1"]
     )

@@ -31,11 +31,15 @@ class PolicySetup:
     encoder: str = "default"
     """Frozen encoder for obs_kind "pixels": "default" (the shipped MAE), "random", or a checkpoint path
     (learner.vision.encoder.load_encoder)."""
+    init_std: float = 1.0
+    """Initial standard deviation of the Gaussian policy's actions, which lie in [-1, 1] (MVP: 1.0)."""
 
     def __post_init__(self):
         _next_post_init(self, PolicySetup)
         if self.obs_kind not in OBS_KINDS:
             raise ValueError(f"obs_kind must be one of {OBS_KINDS}, got {self.obs_kind!r}")
+        if self.init_std <= 0:
+            raise ValueError(f"init_std must be positive, got {self.init_std}")
 
 
 @dataclass

@@ -147,7 +147,7 @@ def train(cfg: TrainConfig, ppo_cfg: PPOConfig, make_env=None) -> dict[str, floa
     try:
         if not cfg.resume:
             if cfg.obs_kind == "oracle":
-                spec = ActorCriticSpec("oracle", env.action_dim, state_dim=env.state_dim)
+                spec = ActorCriticSpec("oracle", env.action_dim, state_dim=env.state_dim, init_std=cfg.init_std)
             else:
                 assert encoder is not None  # loaded above for the pixel observations
                 spec = ActorCriticSpec(
@@ -157,6 +157,7 @@ def train(cfg: TrainConfig, ppo_cfg: PPOConfig, make_env=None) -> dict[str, floa
                     proprio_dim=env.proprio_dim,
                     pooling=cfg.pooling,
                     num_tokens=encoder.config.num_patches if cfg.pooling == "map" else 0,
+                    init_std=cfg.init_std,
                 )
             actor_critic = ActorCritic(spec)
             if encoder is not None:
