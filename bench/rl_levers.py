@@ -101,7 +101,14 @@ def success_at(points: list[tuple[int, float]], step: int) -> float | None:
     return later[0][1] if later else None
 
 
+def observations(levers: list[str]) -> str:
+    """What the compared runs see, for titles: pixels, oracle state, or both."""
+    kinds = {"oracle state" if "oracle" in LEVERS[lever] else "pixels" for lever in levers}
+    return " and ".join(sorted(kinds, reverse=True))
+
+
 def summarise(args) -> dict:
+    title = f"FrankaReach from {observations(args.levers)}"
     table = {}
     for lever in args.levers:
         per_seed = {seed: evaluations(run_dir(args.out, lever, seed)) for seed in args.seeds}
@@ -109,7 +116,7 @@ def summarise(args) -> dict:
             step: {seed: success_at(points, step) for seed, points in per_seed.items()} for step in args.report
         }
     lines = [
-        f"FrankaReach from pixels, one-process trainer: deterministic success ({args.eval_episodes} episodes) at env "
+        f"{title}, one-process trainer: deterministic success ({args.eval_episodes} episodes) at env "
         "steps, mean over seeds (each seed's in brackets; - not reached yet).",
         "",
         "| lever | " + " | ".join(f"{s / 1e6:g}M" for s in args.report) + " |",
@@ -138,7 +145,7 @@ def summarise(args) -> dict:
             returns = training_returns(directory)
             if returns:
                 ax_return.plot(*zip(*returns, strict=True), color=f"C{i}", label=label, alpha=0.8)
-    ax.set(xlabel="env steps", ylabel="deterministic success", ylim=(-0.02, 1.02), title="FrankaReach from pixels")
+    ax.set(xlabel="env steps", ylabel="deterministic success", ylim=(-0.02, 1.02), title=title)
     ax_return.set(xlabel="env steps", ylabel="training-episode return (mean of 20 updates)", title="return")
     for axis in (ax, ax_return):
         axis.grid(alpha=0.3)
