@@ -42,6 +42,8 @@ LEVERS = {
     "lr-3e-4-std-0.3": ["--learning-rate", "3e-4", "--init-std", "0.3"],
     "lr-1e-4-std-0.3": ["--learning-rate", "1e-4", "--init-std", "0.3"],
     "map-std-0.3": ["--pooling", "map", "--init-std", "0.3"],
+    "keypoints-lr-3e-4-std-0.3": ["--pooling", "keypoints", "--learning-rate", "3e-4", "--init-std", "0.3"],
+    "keypoints-lr-1e-4-std-0.3": ["--pooling", "keypoints", "--learning-rate", "1e-4", "--init-std", "0.3"],
     "oracle": ["--obs-kind", "oracle"],
     "oracle-lr-1e-4": ["--obs-kind", "oracle", "--learning-rate", "1e-4"],
     "oracle-std-0.3": ["--obs-kind", "oracle", "--init-std", "0.3"],

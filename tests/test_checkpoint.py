@@ -66,9 +66,10 @@ def test_round_trip_restores_model_optimizer_schedule_and_trainer_state(tmp_path
     torch.testing.assert_close(policy.act_deterministic(obs), ppo.actor_critic.act_deterministic(obs))
 
 
-def test_round_trip_of_a_map_pooling_policy(tmp_path):
+@pytest.mark.parametrize("pooling", ["map", "keypoints"])
+def test_round_trip_of_a_token_pooling_policy(tmp_path, pooling):
     torch.manual_seed(0)
-    spec = ActorCriticSpec("pixels", action_dim=3, embed_dim=32, proprio_dim=5, pooling="map", num_tokens=16)
+    spec = ActorCriticSpec("pixels", action_dim=3, embed_dim=32, proprio_dim=5, pooling=pooling, num_tokens=16)
     ppo = PPO(ActorCritic(spec), PPOConfig(num_iterations=10, num_epochs=1, num_minibatches=2))
     g = torch.Generator().manual_seed(1)
     obs = {"tokens": torch.randn(64, 16, 32, generator=g), "proprio": torch.randn(64, 5, generator=g)}
@@ -76,7 +77,7 @@ def test_round_trip_of_a_map_pooling_policy(tmp_path):
     ppo.update(batch)  # the pooling's weights differ from their initialisation
     save_checkpoint(tmp_path / "ckpt", ppo, {})
     policy = load_policy(tmp_path / "ckpt")
-    assert policy.spec == spec and policy.token_pooling is not None
+    assert policy.spec == spec and (policy.token_pooling if pooling == "map" else policy.keypoints) is not None
     torch.testing.assert_close(policy.act_deterministic(obs), ppo.actor_critic.act_deterministic(obs))
 
 

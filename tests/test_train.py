@@ -18,6 +18,7 @@ from learner.rl.ppo import PPO
 from learner.rl.rollout import RolloutStorage
 from learner.rl.train import build_parser, collect_rollout, main
 from learner.vision.encoder import load_encoder
+from learner.vision.pooling import SpatialSoftArgmax
 
 REQUIRED_METRICS = (
     "charts/episodic_return",
@@ -127,6 +128,54 @@ def test_pixel_rollout_stores_embeddings_and_updates():
     metrics = PPO(model, PPOConfig(num_minibatches=2)).update(batch)
     assert math.isfinite(metrics["losses/value_loss"])
     assert not torch.equal(model.embedding_norm.weight.detach(), encoder.final_norm_state()["weight"])
+
+
+def test_keypoints_put_a_salient_patch_at_its_image_coordinates():
+    """What mean pooling cannot say: where a thing is. One patch token stands out on the score's direction; each
+    keypoint that scores it lands on that patch's centre, and moves with it."""
+    keypoints = SpatialSoftArgmax(dim=8, num_keypoints=2, num_patches=16)  # a 4 x 4 grid
+    with torch.no_grad():
+        keypoints.scores.weight.zero_()
+        keypoints.scores.bias.zero_()
+        keypoints.scores.weight[0, 0] = 1.0  # keypoint 0 follows feature 0; keypoint 1 sees nothing
+    tokens = torch.zeros(2, 16, 8)
+    tokens[0, 1 * 4 + 2, 0] = 50.0  # row 1, column 2
+    tokens[1, 3 * 4 + 0, 0] = 50.0  # row 3, column 0
+    out = keypoints(tokens)
+    assert out.shape == (2, 4)
+    torch.testing.assert_close(out[:, :2], torch.tensor([[0.25, -0.25], [-0.75, 0.75]]))
+    torch.testing.assert_close(out[:, 2:], torch.zeros(2, 2))  # uniform weights: the grid's centre
+    assert torch.equal(tokens[0].mean(0), tokens[1].mean(0))  # the mean cannot tell the two apart
+    with pytest.raises(ValueError, match="square grid"):
+        SpatialSoftArgmax(dim=8, num_keypoints=2, num_patches=12)
+
+
+def test_keypoints_pooling_trains_its_scores_on_patch_tokens():
+    torch.set_num_threads(1)
+    encoder = load_encoder("random")
+    env = make_sim_env("FrankaReach", num_envs=2, image_size=encoder.image_size, seed=0, num_workers=1)
+    try:
+        spec = ActorCriticSpec(
+            "pixels",
+            env.action_dim,
+            embed_dim=encoder.embed_dim,
+            proprio_dim=env.proprio_dim,
+            pooling="keypoints",
+            num_tokens=encoder.config.num_patches,
+        )
+        model = ActorCritic(spec)
+        to_policy_obs = PolicyObservation("pixels", encoder, "keypoints")
+        storage = RolloutStorage(4, 2, spec.obs_shapes, env.action_dim)
+        next_obs = collect_rollout(env, model, storage, to_policy_obs(env.reset()), to_policy_obs, EpisodeWindow())
+    finally:
+        env.close()
+    assert set(storage.obs) == {"tokens", "proprio"}
+    assert model.keypoints is not None
+    assert model.embedding_projection.in_features == encoder.embed_dim + 2 * spec.num_keypoints
+    scores = model.keypoints.scores.weight.detach().clone()
+    batch = storage.batch(model.value(next_obs).detach(), PPOConfig())
+    PPO(model, PPOConfig(num_minibatches=2)).update(batch)
+    assert not torch.equal(model.keypoints.scores.weight.detach(), scores)
 
 
 def test_map_pooling_rollout_stores_patch_tokens_and_trains_the_query():

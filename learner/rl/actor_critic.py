@@ -9,6 +9,10 @@ Two observation kinds:
   through the LayerNorm, and attentive pooling (one learned query, learner.vision.pooling.AttentivePooling),
   trained with the policy, makes the embedding that Linear(D -> 128) reads. A fixed CLS or mean keeps where in
   the image things are only faintly; a learned query can pick out the tokens that matter to the task.
+  With pooling "keypoints" the LayerNorm'd tokens' mean and the image coordinates of K learned keypoints
+  (learner.vision.pooling.SpatialSoftArgmax) are concatenated, D + 2K, for Linear(D + 2K -> 128): the embedding
+  the encoder would publish, and where in the image the things the policy needs are (the Reach goal is a few
+  pixels; a linear readout of single patch tokens finds its patch, a linear probe of the mean does not place it).
 
 The encoder itself is not part of this module: rollout storage keeps embeddings, so the PPO update never runs
 the ViT.
@@ -22,11 +26,14 @@ import torch
 from torch import nn
 from torch.distributions import Normal
 
-from learner.vision.pooling import AttentivePooling
+from learner.vision.pooling import AttentivePooling, SpatialSoftArgmax
 
 OBS_KINDS = ("oracle", "pixels")
-POOLINGS = ("embedding", "map")
-"""How a pixels policy gets its image vector: the encoder's own pooled "embedding", or "map" over its tokens."""
+POOLINGS = ("embedding", "map", "keypoints")
+"""How a pixels policy gets its image vector: the encoder's own pooled "embedding", or "map" or "keypoints" over
+its patch tokens."""
+TOKEN_POOLINGS = ("map", "keypoints")
+"""The poolings whose policy observation is the patch tokens rather than the pooled embedding."""
 PIXEL_PROJECTION_DIM = 128
 """Width of each of the embedding and proprio projections in the pixel input (MVP: 128 + 128)."""
 
@@ -50,11 +57,14 @@ class ActorCriticSpec:
     init_std: float = 1.0
     """Initial standard deviation of the state-independent Gaussian policy (MVP: 1.0)."""
     pooling: str = "embedding"
-    """Pixels only, of POOLINGS: "embedding" (MVP's) or "map" (attentive pooling over the patch tokens)."""
+    """Pixels only, of POOLINGS: "embedding" (MVP's), "map" (attentive pooling over the patch tokens) or
+    "keypoints" (their mean and K keypoints' image coordinates)."""
     num_tokens: int = 0
-    """Patch tokens L per image (pooling "map" only)."""
+    """Patch tokens L per image (TOKEN_POOLINGS only)."""
     map_heads: int = 4
     """Attention heads of the "map" pooling (D must be a multiple)."""
+    num_keypoints: int = 16
+    """Keypoints K of the "keypoints" pooling (robomimic's SpatialSoftmax: 32 over a ResNet's feature map)."""
 
     def __post_init__(self):
         if self.obs_kind not in OBS_KINDS:
@@ -71,9 +81,9 @@ class ActorCriticSpec:
             raise ValueError(f"init_std must be positive, got {self.init_std}")
         if self.pooling not in POOLINGS:
             raise ValueError(f"pooling must be one of {POOLINGS}, got {self.pooling!r}")
-        if self.pooling == "map" and (self.obs_kind != "pixels" or self.num_tokens <= 0):
+        if self.pooling in TOKEN_POOLINGS and (self.obs_kind != "pixels" or self.num_tokens <= 0):
             raise ValueError(
-                f"pooling 'map' needs obs_kind 'pixels' and a positive num_tokens, got {self.obs_kind!r}, "
+                f"pooling {self.pooling!r} needs obs_kind 'pixels' and a positive num_tokens, got {self.obs_kind!r}, "
                 f"{self.num_tokens}"
             )
 
@@ -82,7 +92,7 @@ class ActorCriticSpec:
         """Per-sample shape of each policy-observation tensor, by key."""
         if self.obs_kind == "oracle":
             return {"state": (self.state_dim,)}
-        if self.pooling == "map":
+        if self.pooling in TOKEN_POOLINGS:
             return {"tokens": (self.num_tokens, self.embed_dim), "proprio": (self.proprio_dim,)}
         return {"embedding": (self.embed_dim,), "proprio": (self.proprio_dim,)}
 
@@ -114,7 +124,13 @@ class ActorCritic(nn.Module):
         if spec.obs_kind == "pixels":
             self.embedding_norm = nn.LayerNorm(spec.embed_dim)
             self.token_pooling = AttentivePooling(spec.embed_dim, spec.map_heads) if spec.pooling == "map" else None
-            self.embedding_projection = nn.Linear(spec.embed_dim, PIXEL_PROJECTION_DIM)
+            self.keypoints = (
+                SpatialSoftArgmax(spec.embed_dim, spec.num_keypoints, spec.num_tokens)
+                if spec.pooling == "keypoints"
+                else None
+            )
+            image_dim = spec.embed_dim + (2 * spec.num_keypoints if self.keypoints is not None else 0)
+            self.embedding_projection = nn.Linear(image_dim, PIXEL_PROJECTION_DIM)
             self.proprio_projection = nn.Linear(spec.proprio_dim, PIXEL_PROJECTION_DIM)
             input_dim = 2 * PIXEL_PROJECTION_DIM
         else:
@@ -141,6 +157,9 @@ class ActorCritic(nn.Module):
             return obs["state"]
         if self.token_pooling is not None:
             embedding = self.embedding_projection(self.token_pooling(self.embedding_norm(obs["tokens"])))
+        elif self.keypoints is not None:
+            tokens = self.embedding_norm(obs["tokens"])
+            embedding = self.embedding_projection(torch.cat([tokens.mean(dim=1), self.keypoints(tokens)], dim=-1))
         else:
             embedding = self.embedding_projection(self.embedding_norm(obs["embedding"]))
         return torch.cat([embedding, self.proprio_projection(obs["proprio"])], dim=-1)

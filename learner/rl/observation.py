@@ -3,12 +3,13 @@
 import numpy as np
 import torch
 
-from learner.rl.actor_critic import ActorCritic
+from learner.rl.actor_critic import TOKEN_POOLINGS, ActorCritic
 
 
 class PolicyObservation:
     """Turns the env's batched Observation into the policy's tensors: {"state"}, {"embedding", "proprio"}, or,
-    for a policy with pooling "map" (learner.rl.actor_critic), {"tokens": the patch tokens (N, L, D), "proprio"}."""
+    for a policy with pooling "map" or "keypoints" (learner.rl.actor_critic.TOKEN_POOLINGS), {"tokens": the patch
+    tokens (N, L, D), "proprio"}."""
 
     def __init__(self, obs_kind: str, encoder=None, pooling: str = "embedding"):
         if obs_kind == "pixels" and encoder is None:
@@ -21,7 +22,7 @@ class PolicyObservation:
         if obs.image is None:
             raise ValueError("obs_kind 'pixels' needs an env that renders images (image_size > 0)")
         proprio = torch.as_tensor(obs.proprio, dtype=torch.float32)
-        if self.pooling == "map":
+        if self.pooling in TOKEN_POOLINGS:
             with torch.inference_mode():
                 tokens = torch.as_tensor(self.encoder.encode_tokens(obs.image)[:, 1:], dtype=torch.float32)
             return {"tokens": tokens.clone(), "proprio": proprio}  # a clone outside inference mode trains

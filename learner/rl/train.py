@@ -20,7 +20,7 @@ import torch
 
 from learner.config_cli import add_config_arguments
 from learner.metrics import MetricsLog, plot_learning_curve, progress_line, read_metrics
-from learner.rl.actor_critic import POOLINGS, ActorCritic, ActorCriticSpec
+from learner.rl.actor_critic import POOLINGS, TOKEN_POOLINGS, ActorCritic, ActorCriticSpec
 from learner.rl.checkpoint import load_checkpoint, save_checkpoint
 from learner.rl.config import PolicySetup, PPOConfig, TrainingBudget
 from learner.rl.envs import EVAL_SEED_OFFSET, EpisodeWindow, make_sim_env
@@ -58,8 +58,9 @@ class TrainConfig(TrainingBudget, PolicySetup):
     docs/results/ppo-update-threads.md)."""
     pooling: str = "embedding"
     """How the pixels policy pools the frozen encoder's output (learner.rl.actor_critic.POOLINGS): "embedding"
-    (MVP's: the encoder's own CLS or patch mean) or "map" (attentive pooling over the patch tokens, trained with
-    the policy). "map" runs in this trainer only: the graph's encoder node publishes pooled embeddings."""
+    (MVP's: the encoder's own CLS or patch mean), "map" (attentive pooling over the patch tokens, trained with
+    the policy) or "keypoints" (the tokens' mean and learned keypoints' image coordinates). "map" and "keypoints"
+    run in this trainer only: the graph's encoder node publishes pooled embeddings."""
     resume: str = ""
     """Checkpoint stem to resume from (run_dir/checkpoints/iter_NNNNNN); its configs replace the flags."""
 
@@ -156,7 +157,7 @@ def train(cfg: TrainConfig, ppo_cfg: PPOConfig, make_env=None) -> dict[str, floa
                     embed_dim=encoder.embed_dim,
                     proprio_dim=env.proprio_dim,
                     pooling=cfg.pooling,
-                    num_tokens=encoder.config.num_patches if cfg.pooling == "map" else 0,
+                    num_tokens=encoder.config.num_patches if cfg.pooling in TOKEN_POOLINGS else 0,
                     init_std=cfg.init_std,
                 )
             actor_critic = ActorCritic(spec)

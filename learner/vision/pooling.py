@@ -4,7 +4,12 @@
 - "mean": the mean of the patch tokens;
 - "map": multi-head attention pooling, a learned query attending over the patch tokens, trained with the
   policy: the revisit paper's headline setting (after Voltron's MAP; here the attention alone, the policy's MLP
-  follows it).
+  follows it);
+- SpatialSoftArgmax (the RL policy's "keypoints" pooling, learner.rl.actor_critic): K learned scores per patch
+  token, a softmax over the patches for each, and the expected image coordinates of each of the K keypoints
+  (Levine et al. 2016, "End-to-End Training of Deep Visuomotor Policies"; robomimic's SpatialSoftmax). Mean and
+  MAP pool the tokens' contents, and where in the image a thing is survives them only through what the
+  position embedding left in the contents; keypoints hand the policy that position as two numbers.
 
 MAP is torch's nn.MultiheadAttention with one learned query: the same parameters (in_proj_weight/bias,
 out_proj), the same function. Its forward runs in a cheaper order that one query allows:
@@ -63,6 +68,35 @@ class AttentivePooling(nn.Module):
         pooled = torch.bmm(self.attention(tokens), tokens)  # (N, H, D)
         values = torch.einsum("nhd,hcd->nhc", pooled, w_v.view(self.num_heads, head, d)) + b_v.view(-1, head)
         return self.out_proj(values.reshape(n, d))
+
+
+class SpatialSoftArgmax(nn.Module):
+    """Patch tokens on a square grid -> the expected (x, y) of K keypoints, each a softmax over the patches of a
+    learned linear score of their tokens. Coordinates are the patch centres, in [-1, 1] from left to right and
+    from top to bottom."""
+
+    coordinates: torch.Tensor
+    """(L, 2): each patch's centre (x, y), a buffer."""
+
+    def __init__(self, dim: int, num_keypoints: int, num_patches: int):
+        super().__init__()
+        side = math.isqrt(num_patches)
+        if side * side != num_patches:
+            raise ValueError(f"keypoints need a square grid of patches, got {num_patches}")
+        if num_keypoints <= 0:
+            raise ValueError(f"num_keypoints must be positive, got {num_keypoints}")
+        self.scores = nn.Linear(dim, num_keypoints)
+        centres = (torch.arange(side, dtype=torch.float32) + 0.5) / side * 2 - 1
+        y, x = torch.meshgrid(centres, centres, indexing="ij")  # patches in row-major order, as the ViT's
+        self.register_buffer("coordinates", torch.stack([x.flatten(), y.flatten()], dim=1), persistent=False)
+
+    def attention(self, tokens: torch.Tensor) -> torch.Tensor:
+        """tokens: (N, L, D) -> each keypoint's weights over the patches (N, K, L), summing to 1 over L."""
+        return torch.softmax(self.scores(tokens), dim=1).transpose(1, 2)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        """tokens: (N, L, D) -> (N, 2K): x1, y1, x2, y2, ..."""
+        return (self.attention(tokens) @ self.coordinates).flatten(1)
 
 
 class TokenPooling(nn.Module):
