@@ -44,12 +44,23 @@ LEVERS = {
     "map-std-0.3": ["--pooling", "map", "--init-std", "0.3"],
     "keypoints-lr-3e-4-std-0.3": ["--pooling", "keypoints", "--learning-rate", "3e-4", "--init-std", "0.3"],
     "keypoints-lr-1e-4-std-0.3": ["--pooling", "keypoints", "--learning-rate", "1e-4", "--init-std", "0.3"],
+    "asym-lr-3e-4-std-0.3": ["--asymmetric-critic", "--learning-rate", "3e-4", "--init-std", "0.3"],
+    "asym-keypoints-lr-3e-4-std-0.3": [
+        "--asymmetric-critic",
+        "--pooling",
+        "keypoints",
+        "--learning-rate",
+        "3e-4",
+        "--init-std",
+        "0.3",
+    ],
     "oracle": ["--obs-kind", "oracle"],
     "oracle-lr-1e-4": ["--obs-kind", "oracle", "--learning-rate", "1e-4"],
     "oracle-std-0.3": ["--obs-kind", "oracle", "--init-std", "0.3"],
 }
 """Lever name -> precontrol-train flags added to the shared ones (a repeated flag's last value wins); "baseline" is
-today's configuration. The oracle levers see the state vector instead of pixels: PPO's own speed on the task,
+today's configuration. The asym levers' critic sees the oracle state (training only; the actor sees pixels).
+The oracle levers see the state vector instead of pixels: PPO's own speed on the task,
 without the encoder, at the same budget and batch shape."""
 SHARED = [
     "--task", "FrankaReach", "--obs-kind", "pixels", "--encoder", "default",

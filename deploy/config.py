@@ -46,9 +46,9 @@ class RestartPolicy:
 
 @dataclass
 class RunConfig(PolicySetup):
-    """One run of the actor-learner graph. task, obs_kind, encoder and init_std (learner.rl.config.PolicySetup) go
-    to every node that needs them; `learner` and `parameters` are checked against the nodes' parameters
-    (nodes.parameters) when the file is loaded."""
+    """One run of the actor-learner graph. task, obs_kind, encoder, init_std and asymmetric_critic
+    (learner.rl.config.PolicySetup) go to every node that needs them; `learner` and `parameters` are checked
+    against the nodes' parameters (nodes.parameters) when the file is loaded."""
 
     name: str = ""
     """run directory name under runs_dir; "" = <UTC time>-<task>"""
@@ -170,7 +170,7 @@ def run_processes(config: RunConfig) -> dict[str, list[str]]:
                     "num_envs": config.envs_per_sim_node,
                     "image_size": config.image_size if pixels else 0,
                     "seed": config.seed + 1000 * k,
-                    "send_state": not pixels,
+                    "send_state": not pixels or config.asymmetric_critic,
                     **extra.get("sim", {}),
                 },
             )
@@ -202,6 +202,7 @@ def run_processes(config: RunConfig) -> dict[str, list[str]]:
                 "obs_kind": config.obs_kind,
                 "encoder": config.encoder,
                 "init_std": config.init_std,
+                "asymmetric_critic": config.asymmetric_critic,
                 "image_size": config.image_size,
                 "seed": config.seed,
                 **config.learner,

@@ -230,6 +230,10 @@ class ActorNode(PrecontrolNode[ActorNodeConfig]):
             return None
         if embedding.shape[0] != arrays.num_envs:
             raise ValueError(f"embeddings for {embedding.shape[0]} envs, EnvStep has {arrays.num_envs}")
+        if self.policy is not None and "state" in self.policy.spec.obs_shapes:  # an asymmetric critic's input
+            if arrays.state.shape[1] == 0:
+                raise ValueError("EnvStep carries no oracle state for the asymmetric critic (send_state:=true)")
+            return {"embedding": embedding, "proprio": arrays.proprio, "state": arrays.state}
         return {"embedding": embedding, "proprio": arrays.proprio}
 
     def try_act(self) -> None:

@@ -206,6 +206,7 @@ class LearnerNode(PrecontrolNode[LearnerNodeConfig]):
             embed_dim=self.encoder.embed_dim,
             proprio_dim=layout.proprio_dim,
             init_std=c.init_std,
+            critic_state_dim=layout.state_dim if c.asymmetric_critic else 0,
         )
 
     def publish_weights(self) -> None:

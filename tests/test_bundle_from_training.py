@@ -1,5 +1,6 @@
 """A bundle exported from a real (tiny) precontrol-train run reproduces what the policy saw in simulation:
-the same embedding of a rendered frame, the same proprio from the same joint readings, the same action."""
+the same embedding of a rendered frame, the same proprio from the same joint readings, the same action. The run
+trains an asymmetric critic: the bundle serves the actor, which needs no simulator state."""
 
 import subprocess
 import sys
@@ -42,6 +43,7 @@ def test_exported_training_run_matches_the_simulator(tmp_path, vec_env):
         "1",
         "--eval-envs",
         "1",
+        "--asymmetric-critic",
         "--run-dir",
         str(run),
     ]
@@ -51,6 +53,7 @@ def test_exported_training_run_matches_the_simulator(tmp_path, vec_env):
     assert result.returncode == 0, result.stderr
     bundle = load_bundle(out, precision="fp32", device="cpu")
     assert bundle.meta["training"]["iteration"] == 1
+    assert bundle.meta["policy"]["actor_critic"]["critic_state_dim"] > 0
 
     env = vec_env(task="FrankaReach", num_envs=1, image_size=bundle.encoder.image_size, seed=3)
     env.reset()

@@ -3,11 +3,13 @@
 
 import json
 
+import pytest
 from ros_helpers import start_supervisor, wait_exit
 from test_graph import diagnostics, rows, small_graph
 
 
-def test_pixel_graph_pairs_embeddings_and_trains(tmp_path):
+@pytest.mark.parametrize("asymmetric_critic", [False, True], ids=["mvp-critic", "asymmetric-critic"])
+def test_pixel_graph_pairs_embeddings_and_trains(tmp_path, asymmetric_critic):
     run_dir = tmp_path / "run"
     config = small_graph(
         tmp_path,
@@ -17,6 +19,7 @@ def test_pixel_graph_pairs_embeddings_and_trains(tmp_path):
         encoder="random",
         envs_per_sim_node=2,
         recorder=False,
+        asymmetric_critic=asymmetric_critic,
     )
     data = json.loads(config.read_text())
     data["learner"].update(samples_per_update=32, eval_episodes=0)  # one 8-step chunk of each actor
@@ -39,3 +42,8 @@ def test_pixel_graph_pairs_embeddings_and_trains(tmp_path):
         assert actor.get("counters/stale_frames", 0) <= sim.get("counters/steps_resent", 0)
         assert actor.get("counters/encoder_mismatches", 0) == 0
         assert actor["counters/chunks_sent"] >= 3
+    # An asymmetric critic's oracle state travels with every step and chunk: the sim nodes send it, the actors
+    # book it, and the learner's policy reads it (a chunk without it would be counted malformed).
+    spec = json.loads(sorted((run_dir / "checkpoints").glob("iter_*.json"))[-1].read_text())["actor_critic"]
+    assert spec["critic_state_dim"] == (27 if asymmetric_critic else 0)
+    assert "dropped malformed message" not in output, output

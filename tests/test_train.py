@@ -9,7 +9,7 @@ import torch
 
 from learner.metrics import read_metrics
 from learner.rl.actor_critic import ActorCritic, ActorCriticSpec
-from learner.rl.checkpoint import load_policy
+from learner.rl.checkpoint import load_policy, save_checkpoint
 from learner.rl.config import PPOConfig
 from learner.rl.envs import EpisodeWindow, make_sim_env
 from learner.rl.evaluate import main as evaluate_main
@@ -206,3 +206,47 @@ def test_map_pooling_rollout_stores_patch_tokens_and_trains_the_query():
     batch = storage.batch(model.value(next_obs).detach(), PPOConfig())
     PPO(model, PPOConfig(num_minibatches=2)).update(batch)
     assert not torch.equal(model.token_pooling.query.detach(), query)
+
+
+def test_asymmetric_critic_reads_the_oracle_state_and_the_actor_pixels_only(tmp_path):
+    torch.set_num_threads(1)
+    encoder = load_encoder("random")
+    env = make_sim_env("FrankaReach", num_envs=2, image_size=encoder.image_size, seed=0, num_workers=1)
+    try:
+        spec = ActorCriticSpec(
+            "pixels",
+            env.action_dim,
+            embed_dim=encoder.embed_dim,
+            proprio_dim=env.proprio_dim,
+            critic_state_dim=env.state_dim,
+        )
+        model = ActorCritic(spec)
+        to_policy_obs = PolicyObservation("pixels", encoder, with_state=True)
+        storage = RolloutStorage(4, 2, spec.obs_shapes, env.action_dim)
+        first_obs = env.reset()
+        next_obs = collect_rollout(env, model, storage, to_policy_obs(first_obs), to_policy_obs, EpisodeWindow())
+    finally:
+        env.close()
+    assert set(storage.obs) == {"embedding", "proprio", "state"}
+    torch.testing.assert_close(storage.obs["state"][0], torch.as_tensor(first_obs.state))
+    assert model.critic[0].in_features == env.state_dim
+    # The value follows the state alone; the actor, all that a deployed policy runs, needs no state.
+    other_pixels = {**next_obs, "embedding": torch.randn_like(next_obs["embedding"])}
+    torch.testing.assert_close(model.value(other_pixels), model.value(next_obs))
+    assert not torch.equal(model.value({**next_obs, "state": next_obs["state"] + 1.0}), model.value(next_obs))
+    actor_obs = {key: next_obs[key] for key in spec.actor_obs_shapes}
+    assert model.act_deterministic(actor_obs).shape == (2, env.action_dim)
+    with pytest.raises(KeyError, match="state"):
+        model.value(actor_obs)
+    ppo = PPO(model, PPOConfig(num_iterations=10, num_minibatches=2))
+    critic_weight = model.critic[0].weight.detach().clone()
+    ppo.update(storage.batch(model.value(next_obs).detach(), PPOConfig()))
+    assert not torch.equal(model.critic[0].weight.detach(), critic_weight)
+    save_checkpoint(tmp_path / "ckpt", ppo, {})
+    restored = load_policy(tmp_path / "ckpt")
+    assert restored.spec == spec
+    torch.testing.assert_close(restored.value(next_obs), model.value(next_obs))
+    with pytest.raises(ValueError, match="critic_state_dim"):
+        ActorCriticSpec("oracle", 3, state_dim=6, critic_state_dim=6)
+    with pytest.raises(SystemExit, match="asymmetric_critic"):
+        main(["--obs-kind", "oracle", "--asymmetric-critic"])

@@ -14,6 +14,11 @@ Two observation kinds:
   the encoder would publish, and where in the image the things the policy needs are (the Reach goal is a few
   pixels; a linear readout of single patch tokens finds its patch, a linear probe of the mean does not place it).
 
+With a positive critic_state_dim the critic sees the oracle state `obs["state"]` (N, S) instead of the shared
+encoding (the asymmetric actor-critic of Pinto et al. 2018): the simulator's privileged state, used in training
+only. The value function then knows where the goal is even when the embedding holds it faintly, so the advantages
+that train the actor are less noisy; the actor, which is all a deployed policy runs, still sees pixels only.
+
 The encoder itself is not part of this module: rollout storage keeps embeddings, so the PPO update never runs
 the ViT.
 """
@@ -65,6 +70,9 @@ class ActorCriticSpec:
     """Attention heads of the "map" pooling (D must be a multiple)."""
     num_keypoints: int = 16
     """Keypoints K of the "keypoints" pooling (robomimic's SpatialSoftmax: 32 over a ResNet's feature map)."""
+    critic_state_dim: int = 0
+    """Pixels only: when positive, the critic reads the oracle state of this size instead of the actor's input
+    (asymmetric actor-critic); 0: MVP's critic over the same input as the actor."""
 
     def __post_init__(self):
         if self.obs_kind not in OBS_KINDS:
@@ -86,15 +94,28 @@ class ActorCriticSpec:
                 f"pooling {self.pooling!r} needs obs_kind 'pixels' and a positive num_tokens, got {self.obs_kind!r}, "
                 f"{self.num_tokens}"
             )
+        if self.critic_state_dim < 0 or (self.critic_state_dim and self.obs_kind != "pixels"):
+            raise ValueError(
+                f"critic_state_dim must be 0, or positive with obs_kind 'pixels', got {self.critic_state_dim} "
+                f"with {self.obs_kind!r}"
+            )
 
     @property
-    def obs_shapes(self) -> dict[str, tuple[int, ...]]:
-        """Per-sample shape of each policy-observation tensor, by key."""
+    def actor_obs_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Per-sample shape of each tensor the actor reads, by key: what a deployed policy needs."""
         if self.obs_kind == "oracle":
             return {"state": (self.state_dim,)}
         if self.pooling in TOKEN_POOLINGS:
             return {"tokens": (self.num_tokens, self.embed_dim), "proprio": (self.proprio_dim,)}
         return {"embedding": (self.embed_dim,), "proprio": (self.proprio_dim,)}
+
+    @property
+    def obs_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Per-sample shape of each observation tensor that training stores, by key: the actor's, and the
+        oracle state of an asymmetric critic."""
+        if self.critic_state_dim:
+            return {**self.actor_obs_shapes, "state": (self.critic_state_dim,)}
+        return self.actor_obs_shapes
 
 
 def _mlp(input_dim: int, hidden_sizes: tuple[int, ...], output_dim: int, head_gain: float) -> nn.Sequential:
@@ -136,7 +157,7 @@ class ActorCritic(nn.Module):
         else:
             input_dim = spec.state_dim
         self.actor = _mlp(input_dim, spec.hidden_sizes, spec.action_dim, head_gain=0.01)
-        self.critic = _mlp(input_dim, spec.hidden_sizes, 1, head_gain=1.0)
+        self.critic = _mlp(spec.critic_state_dim or input_dim, spec.hidden_sizes, 1, head_gain=1.0)
         self.log_std = nn.Parameter(torch.full((spec.action_dim,), math.log(spec.init_std)))
 
     def load_final_norm(self, state: dict[str, torch.Tensor]) -> None:
@@ -147,12 +168,7 @@ class ActorCritic(nn.Module):
 
     def features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """Shared input encoding: obs tensors (N, ...) -> (N, F), F = S (oracle) or 256 (pixels)."""
-        missing = [key for key in self.spec.obs_shapes if key not in obs]
-        if missing:
-            raise KeyError(
-                f"policy observation lacks {missing} (obs_kind {self.spec.obs_kind!r} needs "
-                f"{list(self.spec.obs_shapes)}, got {list(obs)})"
-            )
+        self._require(obs, self.spec.actor_obs_shapes)
         if self.spec.obs_kind == "oracle":
             return obs["state"]
         if self.token_pooling is not None:
@@ -164,13 +180,28 @@ class ActorCritic(nn.Module):
             embedding = self.embedding_projection(self.embedding_norm(obs["embedding"]))
         return torch.cat([embedding, self.proprio_projection(obs["proprio"])], dim=-1)
 
+    def _require(self, obs: dict[str, torch.Tensor], shapes: dict[str, tuple[int, ...]]) -> None:
+        missing = [key for key in shapes if key not in obs]
+        if missing:
+            raise KeyError(
+                f"policy observation lacks {missing} (obs_kind {self.spec.obs_kind!r} needs {list(shapes)}, got "
+                f"{list(obs)})"
+            )
+
+    def _critic(self, obs: dict[str, torch.Tensor], features: torch.Tensor) -> torch.Tensor:
+        """V(o): (N,), from the oracle state (asymmetric) or the shared features (N, F)."""
+        if self.spec.critic_state_dim:
+            self._require(obs, self.spec.obs_shapes)
+            return self.critic(obs["state"]).squeeze(-1)
+        return self.critic(features).squeeze(-1)
+
     def distribution(self, features: torch.Tensor) -> Normal:
         """Action distribution for features (N, F): Normal with mean (N, A) and std (A,) broadcast."""
         return Normal(self.actor(features), self.log_std.exp().expand(features.shape[0], -1))
 
     def value(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """State value V(o): (N,)."""
-        return self.critic(self.features(obs)).squeeze(-1)
+        return self._critic(obs, self.features(obs))
 
     def act(
         self, obs: dict[str, torch.Tensor], deterministic: bool = False
@@ -180,7 +211,7 @@ class ActorCritic(nn.Module):
         features = self.features(obs)
         dist = self.distribution(features)
         actions = dist.mean if deterministic else dist.sample()
-        return actions, dist.log_prob(actions).sum(-1), self.critic(features).squeeze(-1)
+        return actions, dist.log_prob(actions).sum(-1), self._critic(obs, features)
 
     def act_deterministic(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """The policy mean, for evaluation: (N, A)."""
@@ -192,4 +223,4 @@ class ActorCritic(nn.Module):
         """For the PPO update, given actions (N, A): (log_probs (N,), entropy (N,), values (N,))."""
         features = self.features(obs)
         dist = self.distribution(features)
-        return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), self.critic(features).squeeze(-1)
+        return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), self._critic(obs, features)

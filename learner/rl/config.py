@@ -33,9 +33,15 @@ class PolicySetup:
     (learner.vision.encoder.load_encoder)."""
     init_std: float = 1.0
     """Initial standard deviation of the Gaussian policy's actions, which lie in [-1, 1] (MVP: 1.0)."""
+    asymmetric_critic: bool = False
+    """Pixels only: the critic sees the simulator's oracle state while the actor sees pixels (training-only
+    privileged information, Pinto et al. 2018; learner.rl.actor_critic). Off: MVP's critic over the actor's
+    input."""
 
     def __post_init__(self):
         _next_post_init(self, PolicySetup)
+        if self.asymmetric_critic and self.obs_kind != "pixels":
+            raise ValueError("asymmetric_critic needs obs_kind 'pixels' (an oracle policy's critic sees the state)")
         if self.obs_kind not in OBS_KINDS:
             raise ValueError(f"obs_kind must be one of {OBS_KINDS}, got {self.obs_kind!r}")
         if self.init_std <= 0:

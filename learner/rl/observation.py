@@ -9,16 +9,23 @@ from learner.rl.actor_critic import TOKEN_POOLINGS, ActorCritic
 class PolicyObservation:
     """Turns the env's batched Observation into the policy's tensors: {"state"}, {"embedding", "proprio"}, or,
     for a policy with pooling "map" or "keypoints" (learner.rl.actor_critic.TOKEN_POOLINGS), {"tokens": the patch
-    tokens (N, L, D), "proprio"}."""
+    tokens (N, L, D), "proprio"}. With `with_state` a pixels observation also carries {"state"}, the oracle state
+    an asymmetric critic reads."""
 
-    def __init__(self, obs_kind: str, encoder=None, pooling: str = "embedding"):
+    def __init__(self, obs_kind: str, encoder=None, pooling: str = "embedding", with_state: bool = False):
         if obs_kind == "pixels" and encoder is None:
             raise ValueError("obs_kind 'pixels' needs an encoder")
-        self.obs_kind, self.encoder, self.pooling = obs_kind, encoder, pooling
+        self.obs_kind, self.encoder, self.pooling, self.with_state = obs_kind, encoder, pooling, with_state
 
     def __call__(self, obs) -> dict[str, torch.Tensor]:
         if self.obs_kind == "oracle":
             return {"state": torch.as_tensor(obs.state, dtype=torch.float32)}
+        pixels = self._pixels(obs)
+        if self.with_state:
+            pixels["state"] = torch.as_tensor(obs.state, dtype=torch.float32)
+        return pixels
+
+    def _pixels(self, obs) -> dict[str, torch.Tensor]:
         if obs.image is None:
             raise ValueError("obs_kind 'pixels' needs an env that renders images (image_size > 0)")
         proprio = torch.as_tensor(obs.proprio, dtype=torch.float32)

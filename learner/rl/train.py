@@ -142,7 +142,7 @@ def train(cfg: TrainConfig, ppo_cfg: PPOConfig, make_env=None) -> dict[str, floa
 
         encoder = load_encoder(cfg.encoder)
         image_size = encoder.image_size
-    to_policy_obs = PolicyObservation(cfg.obs_kind, encoder, cfg.pooling)
+    to_policy_obs = PolicyObservation(cfg.obs_kind, encoder, cfg.pooling, with_state=cfg.asymmetric_critic)
     # Resumed runs restart their envs on a new seed so they do not replay the episodes already trained on.
     env = make_env(cfg.task, cfg.num_envs, image_size, cfg.seed + trainer_state["iteration"], cfg.num_workers)
     try:
@@ -159,6 +159,7 @@ def train(cfg: TrainConfig, ppo_cfg: PPOConfig, make_env=None) -> dict[str, floa
                     pooling=cfg.pooling,
                     num_tokens=encoder.config.num_patches if cfg.pooling in TOKEN_POOLINGS else 0,
                     init_std=cfg.init_std,
+                    critic_state_dim=env.state_dim if cfg.asymmetric_critic else 0,
                 )
             actor_critic = ActorCritic(spec)
             if encoder is not None:
