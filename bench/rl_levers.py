@@ -54,12 +54,31 @@ LEVERS = {
         "--init-std",
         "0.3",
     ],
+    "asym-predict-lr-3e-4-std-0.3": [
+        "--asymmetric-critic",
+        "--predict-state",
+        "--learning-rate",
+        "3e-4",
+        "--init-std",
+        "0.3",
+    ],
+    "asym-predict-keypoints-lr-3e-4-std-0.3": [
+        "--asymmetric-critic",
+        "--predict-state",
+        "--pooling",
+        "keypoints",
+        "--learning-rate",
+        "3e-4",
+        "--init-std",
+        "0.3",
+    ],
     "oracle": ["--obs-kind", "oracle"],
     "oracle-lr-1e-4": ["--obs-kind", "oracle", "--learning-rate", "1e-4"],
     "oracle-std-0.3": ["--obs-kind", "oracle", "--init-std", "0.3"],
 }
 """Lever name -> precontrol-train flags added to the shared ones (a repeated flag's last value wins); "baseline" is
-today's configuration. The asym levers' critic sees the oracle state (training only; the actor sees pixels).
+today's configuration. The asym levers' critic sees the oracle state (training only; the actor sees pixels); with
+"predict" the actor's input encoding also learns to predict that state (an auxiliary loss).
 The oracle levers see the state vector instead of pixels: PPO's own speed on the task,
 without the encoder, at the same budget and batch shape."""
 SHARED = [

@@ -46,9 +46,9 @@ class RestartPolicy:
 
 @dataclass
 class RunConfig(PolicySetup):
-    """One run of the actor-learner graph. task, obs_kind, encoder, init_std and asymmetric_critic
-    (learner.rl.config.PolicySetup) go to every node that needs them; `learner` and `parameters` are checked
-    against the nodes' parameters (nodes.parameters) when the file is loaded."""
+    """One run of the actor-learner graph. The policy's fields (learner.rl.config.PolicySetup: task, obs_kind,
+    encoder, init_std, asymmetric_critic, predict_state) go to every node that needs them; `learner` and
+    `parameters` are checked against the nodes' parameters (nodes.parameters) when the file is loaded."""
 
     name: str = ""
     """run directory name under runs_dir; "" = <UTC time>-<task>"""
@@ -203,6 +203,7 @@ def run_processes(config: RunConfig) -> dict[str, list[str]]:
                 "encoder": config.encoder,
                 "init_std": config.init_std,
                 "asymmetric_critic": config.asymmetric_critic,
+                "predict_state": config.predict_state,
                 "image_size": config.image_size,
                 "seed": config.seed,
                 **config.learner,

@@ -207,6 +207,7 @@ class LearnerNode(PrecontrolNode[LearnerNodeConfig]):
             proprio_dim=layout.proprio_dim,
             init_std=c.init_std,
             critic_state_dim=layout.state_dim if c.asymmetric_critic else 0,
+            state_decoder=c.predict_state,
         )
 
     def publish_weights(self) -> None:

@@ -209,6 +209,8 @@ def test_map_pooling_rollout_stores_patch_tokens_and_trains_the_query():
 
 
 def test_asymmetric_critic_reads_the_oracle_state_and_the_actor_pixels_only(tmp_path):
+    """The critic's oracle state comes with every stored sample; the state decoder learns it back from the
+    actor's own input encoding (the auxiliary loss), and neither is needed to act."""
     torch.set_num_threads(1)
     encoder = load_encoder("random")
     env = make_sim_env("FrankaReach", num_envs=2, image_size=encoder.image_size, seed=0, num_workers=1)
@@ -219,6 +221,7 @@ def test_asymmetric_critic_reads_the_oracle_state_and_the_actor_pixels_only(tmp_
             embed_dim=encoder.embed_dim,
             proprio_dim=env.proprio_dim,
             critic_state_dim=env.state_dim,
+            state_decoder=True,
         )
         model = ActorCritic(spec)
         to_policy_obs = PolicyObservation("pixels", encoder, with_state=True)
@@ -238,15 +241,21 @@ def test_asymmetric_critic_reads_the_oracle_state_and_the_actor_pixels_only(tmp_
     assert model.act_deterministic(actor_obs).shape == (2, env.action_dim)
     with pytest.raises(KeyError, match="state"):
         model.value(actor_obs)
-    ppo = PPO(model, PPOConfig(num_iterations=10, num_minibatches=2))
+    ppo = PPO(model, PPOConfig(num_iterations=10, num_minibatches=2, lr_schedule="constant"))
     critic_weight = model.critic[0].weight.detach().clone()
-    ppo.update(storage.batch(model.value(next_obs).detach(), PPOConfig()))
+    batch = storage.batch(model.value(next_obs).detach(), PPOConfig())
+    state_losses = [ppo.update(batch)["losses/state_prediction"] for _ in range(5)]
     assert not torch.equal(model.critic[0].weight.detach(), critic_weight)
+    assert state_losses[-1] < 0.5 * state_losses[0], state_losses
     save_checkpoint(tmp_path / "ckpt", ppo, {})
     restored = load_policy(tmp_path / "ckpt")
     assert restored.spec == spec
     torch.testing.assert_close(restored.value(next_obs), model.value(next_obs))
     with pytest.raises(ValueError, match="critic_state_dim"):
         ActorCriticSpec("oracle", 3, state_dim=6, critic_state_dim=6)
+    with pytest.raises(ValueError, match="state_decoder"):
+        ActorCriticSpec("pixels", 3, embed_dim=8, proprio_dim=4, state_decoder=True)
     with pytest.raises(SystemExit, match="asymmetric_critic"):
         main(["--obs-kind", "oracle", "--asymmetric-critic"])
+    with pytest.raises(SystemExit, match="predict_state needs asymmetric_critic"):
+        main(["--predict-state"])

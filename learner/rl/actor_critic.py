@@ -19,6 +19,11 @@ encoding (the asymmetric actor-critic of Pinto et al. 2018): the simulator's pri
 only. The value function then knows where the goal is even when the embedding holds it faintly, so the advantages
 that train the actor are less noisy; the actor, which is all a deployed policy runs, still sees pixels only.
 
+With state_decoder as well, a linear decoder reads the oracle state back from the actor's input encoding, and PPO
+adds its squared error to the loss (PPOConfig.state_prediction_coef): an auxiliary task with privileged targets,
+so that the trainable image head (the norm, the projection, the keypoints) learns where the goal is by
+supervised regression on every sample, not only from the policy gradient. It is not used when acting.
+
 The encoder itself is not part of this module: rollout storage keeps embeddings, so the PPO update never runs
 the ViT.
 """
@@ -73,6 +78,9 @@ class ActorCriticSpec:
     critic_state_dim: int = 0
     """Pixels only: when positive, the critic reads the oracle state of this size instead of the actor's input
     (asymmetric actor-critic); 0: MVP's critic over the same input as the actor."""
+    state_decoder: bool = False
+    """With critic_state_dim: a linear decoder from the actor's input encoding to the oracle state, trained as an
+    auxiliary loss (PPOConfig.state_prediction_coef); off: none (MVP)."""
 
     def __post_init__(self):
         if self.obs_kind not in OBS_KINDS:
@@ -99,6 +107,8 @@ class ActorCriticSpec:
                 f"critic_state_dim must be 0, or positive with obs_kind 'pixels', got {self.critic_state_dim} "
                 f"with {self.obs_kind!r}"
             )
+        if self.state_decoder and not self.critic_state_dim:
+            raise ValueError("state_decoder needs a positive critic_state_dim (the oracle state it predicts)")
 
     @property
     def actor_obs_shapes(self) -> dict[str, tuple[int, ...]]:
@@ -158,6 +168,7 @@ class ActorCritic(nn.Module):
             input_dim = spec.state_dim
         self.actor = _mlp(input_dim, spec.hidden_sizes, spec.action_dim, head_gain=0.01)
         self.critic = _mlp(spec.critic_state_dim or input_dim, spec.hidden_sizes, 1, head_gain=1.0)
+        self.state_decoder = nn.Linear(input_dim, spec.critic_state_dim) if spec.state_decoder else None
         self.log_std = nn.Parameter(torch.full((spec.action_dim,), math.log(spec.init_std)))
 
     def load_final_norm(self, state: dict[str, torch.Tensor]) -> None:
@@ -221,6 +232,11 @@ class ActorCritic(nn.Module):
         self, obs: dict[str, torch.Tensor], actions: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """For the PPO update, given actions (N, A): (log_probs (N,), entropy (N,), values (N,))."""
-        features = self.features(obs)
+        return self.evaluate_features(obs, self.features(obs), actions)
+
+    def evaluate_features(
+        self, obs: dict[str, torch.Tensor], features: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """evaluate_actions with the features (N, F) of `obs` computed already (the update also decodes them)."""
         dist = self.distribution(features)
         return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), self._critic(obs, features)

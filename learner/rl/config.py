@@ -37,9 +37,15 @@ class PolicySetup:
     """Pixels only: the critic sees the simulator's oracle state while the actor sees pixels (training-only
     privileged information, Pinto et al. 2018; learner.rl.actor_critic). Off: MVP's critic over the actor's
     input."""
+    predict_state: bool = False
+    """With asymmetric_critic: the actor's input encoding also predicts the oracle state, an auxiliary loss
+    (learner.rl.actor_critic, PPOConfig.state_prediction_coef) that trains the image head by regression. Off:
+    none (MVP)."""
 
     def __post_init__(self):
         _next_post_init(self, PolicySetup)
+        if self.predict_state and not self.asymmetric_critic:
+            raise ValueError("predict_state needs asymmetric_critic (the oracle state comes with the critic's input)")
         if self.asymmetric_critic and self.obs_kind != "pixels":
             raise ValueError("asymmetric_critic needs obs_kind 'pixels' (an oracle policy's critic sees the state)")
         if self.obs_kind not in OBS_KINDS:
@@ -98,6 +104,10 @@ class PPOConfig:
     """Rewards are multiplied by this before GAE (MVP: 1). Dense rewards of about 1 a step give discounted returns
     near 100, whose value loss dominates the gradient that max_grad_norm clips; a smaller scale is a fixed
     stand-in for return normalisation. Episode returns are reported unscaled."""
+    state_prediction_coef: float = 1.0
+    """Weight of the auxiliary state-prediction loss of a policy with a state decoder (ActorCriticSpec.
+    state_decoder): the mean squared error of the oracle state, standardised over each batch; no effect without
+    one."""
     max_grad_norm: float = 1.0
     """Global gradient-norm clip."""
     normalize_advantages: bool = True

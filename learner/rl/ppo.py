@@ -57,14 +57,20 @@ class PPO:
         minibatch_size = batch_size // cfg.num_minibatches
         if minibatch_size == 0:
             raise ValueError(f"batch of {batch_size} samples is too small for {cfg.num_minibatches} minibatches")
-        clip_fractions, approx_kls = [], []
+        decoder = self.actor_critic.state_decoder
+        if decoder is not None:  # standardised, so that every state dimension counts alike
+            state = batch.obs["state"]
+            state_target = (state - state.mean(0)) / (state.std(0) + 1e-6)
+        clip_fractions, approx_kls, state_losses = [], [], []
         for _epoch in range(cfg.num_epochs):
             order = torch.randperm(batch_size, generator=self.generator)
             for start in range(0, minibatch_size * cfg.num_minibatches, minibatch_size):
                 idx = order[start : start + minibatch_size]
                 # index_select: half the time of advanced indexing for the (B, L, D) patch tokens of "map"
-                new_log_probs, entropy, new_values = self.actor_critic.evaluate_actions(
-                    {key: tensor.index_select(0, idx) for key, tensor in batch.obs.items()}, batch.actions[idx]
+                mb_obs = {key: tensor.index_select(0, idx) for key, tensor in batch.obs.items()}
+                features = self.actor_critic.features(mb_obs)
+                new_log_probs, entropy, new_values = self.actor_critic.evaluate_features(
+                    mb_obs, features, batch.actions[idx]
                 )
                 log_ratio = new_log_probs - batch.log_probs[idx]
                 ratio = log_ratio.exp()
@@ -80,6 +86,10 @@ class PPO:
                 value_loss = (new_values - batch.returns[idx]).pow(2).mean()
                 entropy_loss = entropy.mean()
                 loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy_loss
+                if decoder is not None:
+                    state_loss = (decoder(features) - state_target[idx]).pow(2).mean()
+                    state_losses.append(state_loss.item())
+                    loss = loss + cfg.state_prediction_coef * state_loss
 
                 self.optimizer.zero_grad()
                 loss.backward()
@@ -87,7 +97,9 @@ class PPO:
                 self.optimizer.step()
 
         self.iteration += 1
+        state_prediction = {"losses/state_prediction": sum(state_losses) / len(state_losses)} if state_losses else {}
         return {
+            **state_prediction,
             "charts/learning_rate": learning_rate,
             "charts/action_std": self.actor_critic.log_std.exp().mean().item(),
             "losses/policy_loss": policy_loss.item(),

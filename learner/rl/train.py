@@ -160,6 +160,7 @@ def train(cfg: TrainConfig, ppo_cfg: PPOConfig, make_env=None) -> dict[str, floa
                     num_tokens=encoder.config.num_patches if cfg.pooling in TOKEN_POOLINGS else 0,
                     init_std=cfg.init_std,
                     critic_state_dim=env.state_dim if cfg.asymmetric_critic else 0,
+                    state_decoder=cfg.predict_state,
                 )
             actor_critic = ActorCritic(spec)
             if encoder is not None:
