@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/fault_injection.py                       # every case, oracle FrankaReach, 300k steps
     .venv/bin/python bench/fault_injection.py --cases undisturbed sim --total-steps 100000
+    .venv/bin/python bench/fault_injection.py --init-std 0.3 --total-steps 150000   # converged oracle runs
 
 Cases: `undisturbed` (the reference, one run per --seeds), `sim`, `actor`, `recorder`, `learner_early` (killed
 before its first checkpoint), `learner` (killed after it), all on deploy/configs/oracle_reach.json; `encoder`
@@ -112,6 +113,12 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="seeds of the undisturbed runs")
     parser.add_argument("--total-steps", type=int, default=300_000, help="oracle runs' budget")
     parser.add_argument("--pixel-total-steps", type=int, default=30_000, help="pixel runs' budget")
+    parser.add_argument(
+        "--init-std",
+        type=float,
+        help="the policy's initial action std in every run (default: the configs'); 0.3 makes the oracle runs "
+        "converge within the budget, so that a kill's cost is not lost in the undisturbed runs' spread",
+    )
     parser.add_argument("--kill-at", type=float, default=0.5, help="fraction of the budget trained when killed")
     parser.add_argument("--timeout", type=float, default=1800, help="seconds one run may take")
     parser.add_argument("--out", type=Path, help="keep the run directories here (default: a temporary one)")
@@ -127,6 +134,8 @@ def main() -> None:
         )
         base["learner"]["total_steps"] = args.pixel_total_steps if pixels else args.total_steps
         base.update(domain_id=domain, restart={"backoff_s": 0.5})
+        if args.init_std is not None:
+            base["init_std"] = args.init_std
         for seed in args.seeds if case.startswith("undisturbed") else args.seeds[:1]:
             config = {**base, "seed": seed}
             result = run_case(case, config, out / f"{case}-seed{seed}", args.kill_at, args.timeout)
@@ -142,7 +151,8 @@ def main() -> None:
             if (r["case"] in PIXEL_CASES) == (kind == "pixels") and "success_rate" in r:
                 r["success_minus_undisturbed"] = round(r["success_rate"] - mean, 3)
                 r["within_5_points"] = abs(r["success_rate"] - mean) <= 0.05
-    print(json.dumps({"bench": "fault_injection", "cpu": cpu_description(), "runs": results}))
+    settings = {"total_steps": args.total_steps, "pixel_total_steps": args.pixel_total_steps, "init_std": args.init_std}
+    print(json.dumps({"bench": "fault_injection", "cpu": cpu_description(), **settings, "runs": results}))
 
 
 if __name__ == "__main__":
