@@ -2,6 +2,7 @@
 evaluation table."""
 
 import csv
+import gc
 import json
 import math
 from pathlib import Path
@@ -11,6 +12,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 matplotlib.use("Agg")  # runs headless: workers and CI have no display
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 TENSORBOARD_DIR = "tensorboard"
 """The folder of TensorBoard event files beside metrics.jsonl (`tensorboard --logdir` the run directory)."""
@@ -73,6 +75,16 @@ def logged(value) -> bool:
     return isinstance(value, float) and math.isfinite(value)
 
 
+def save_figure(fig: Figure, path: Path, dpi: int) -> None:
+    """Write `fig` as an image and close it, and free every figure closed before: at most one stays in memory."""
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    # A figure is a reference cycle that holds its pixel buffer, so only a full collection frees it: a process
+    # that plots again and again (the learner, at every checkpoint) otherwise piles up tens of MiB between them.
+    # `fig` itself is still referenced here and goes with the next call's collection.
+    gc.collect()
+
+
 def plot_learning_curve(rows: list[dict], png_path: Path, title: str) -> None:
     """Success rate and episodic return against env steps (training episodes; evaluations as markers)."""
     fig, (ax_success, ax_return) = plt.subplots(1, 2, figsize=(11, 4))
@@ -93,8 +105,7 @@ def plot_learning_curve(rows: list[dict], png_path: Path, title: str) -> None:
     for ax in (ax_success, ax_return):
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(png_path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, png_path, dpi=100)
 
 
 def write_eval_summary(run_dir: Path, rows: dict[str, dict[str, float | int | str]]) -> None:

@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from learner.config_cli import add_config_arguments  # noqa: E402
-from learner.metrics import format_duration  # noqa: E402
+from learner.metrics import format_duration, save_figure  # noqa: E402
 from learner.rl.actor_critic import ActorCritic, ActorCriticSpec  # noqa: E402
 from learner.rl.evaluate import evaluate  # noqa: E402
 from learner.rl.observation import PolicyObservation, deterministic_policy  # noqa: E402
@@ -155,7 +155,7 @@ def fit(
     return float(np.mean(losses))
 
 
-def save_figure(path: Path, results: dict[str, dict], task: str) -> None:
+def plot_success(path: Path, results: dict[str, dict], task: str) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for name, result in results.items():
         rows = result["iterations"]
@@ -168,8 +168,7 @@ def save_figure(path: Path, results: dict[str, dict], task: str) -> None:
     ax.set_title(f"{task}: imitation of the scripted expert on frozen features", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -197,7 +196,7 @@ def main(argv: list[str] | None = None) -> None:
             "results": results,
         }
         (out / "imitation.json").write_text(json.dumps(summary, indent=1))  # after each: a long run keeps its parts
-        save_figure(out / "imitation.png", results, cfg.task)
+        plot_success(out / "imitation.png", results, cfg.task)
     print(f"{'features':>40} | expert | best | final | minutes")
     for name, r in results.items():
         print(

@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 
 import sim as sim_package  # noqa: E402
 from learner.config_cli import add_config_arguments  # noqa: E402
+from learner.metrics import save_figure  # noqa: E402
 from learner.vision.encoder import load_encoder  # noqa: E402
 
 # FrankaReach's oracle state: proprio (18), then hand (3), goal (3), goal - hand (3) (sim/tasks.py).
@@ -228,7 +229,7 @@ def rmse_cm(y: np.ndarray, pred: np.ndarray) -> float:
     return round(100 * float(np.sqrt(((y - pred) ** 2).sum(1).mean())), 2)
 
 
-def save_figure(path: Path, results: dict, data: dict, test: np.ndarray) -> None:
+def plot_predictions(path: Path, results: dict, data: dict, test: np.ndarray) -> None:
     names = list(results)
     fig, axes = plt.subplots(len(TARGETS), len(names), figsize=(3.2 * len(names), 3.2 * len(TARGETS)), squeeze=False)
     for j, name in enumerate(names):
@@ -244,8 +245,7 @@ def save_figure(path: Path, results: dict, data: dict, test: np.ndarray) -> None
             ax.set_ylabel("predicted (m)", fontsize=8)
     axes[0, 0].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -291,7 +291,7 @@ def main(argv: list[str] | None = None) -> None:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    save_figure(out / "probe.png", results, data, test)
+    plot_predictions(out / "probe.png", results, data, test)
     summary: dict[str, Any] = {
         "probe": "FrankaReach goal position, ridge on frozen embeddings",
         "config": asdict(cfg),

@@ -45,7 +45,7 @@ from learner.benchmark.features import (  # noqa: E402
     load_named_encoder,
 )
 from learner.config_cli import add_config_arguments  # noqa: E402
-from learner.metrics import format_duration  # noqa: E402
+from learner.metrics import format_duration, save_figure  # noqa: E402
 from learner.vision.pooling import POOLINGS  # noqa: E402
 from sim import TASKS, is_metaworld  # noqa: E402
 from sim.config import METAWORLD_BENCHMARK_TASKS, METAWORLD_PREFIX  # noqa: E402
@@ -380,8 +380,7 @@ def bar_chart(results: dict, cfg: PVMBenchConfig, path: Path) -> None:
     ax.set_title("Behaviour cloning on frozen encoders: mean ± sd over seeds", fontsize=9)
     ax.legend(fontsize=7, ncol=min(len(cols), 3))
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
 
 
 def learning_curves(results: dict, task: str, path: Path) -> None:
@@ -408,8 +407,7 @@ def learning_curves(results: dict, task: str, path: Path) -> None:
     ax.set_title(f"{task}: every run (one line per seed)", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
 
 
 def expand_tasks(names: list[str]) -> list[str]:

@@ -35,6 +35,7 @@ from PIL import Image  # noqa: E402
 from safetensors.torch import load_file, save_file  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from learner.metrics import save_figure  # noqa: E402
 from learner.vision.image_data import ImageFolder, build_image_bank  # noqa: E402
 from learner.vision.mae import MAEConfig, MaskedAutoencoderViT  # noqa: E402
 from learner.vision.preprocess import IMAGENET_MEAN, IMAGENET_STD, center_crop_resize, normalize  # noqa: E402
@@ -229,8 +230,7 @@ def save_loss_curve(path: Path, metrics: list[dict], ylabel: str = LOSS_LABELS["
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
 
 
 def save_checkpoint(out: Path, model, optimizer, meta: dict) -> None:
