@@ -3,12 +3,14 @@
 import csv
 import json
 import math
+from dataclasses import dataclass
+from typing import Any
 
 import pytest
 import torch
 
 from learner.metrics import read_metrics
-from learner.rl.actor_critic import ActorCritic, ActorCriticSpec
+from learner.rl.actor_critic import TOKEN_POOLINGS, ActorCritic, ActorCriticSpec
 from learner.rl.checkpoint import load_policy, save_checkpoint
 from learner.rl.config import PPOConfig
 from learner.rl.envs import EpisodeWindow, make_sim_env
@@ -17,7 +19,7 @@ from learner.rl.observation import PolicyObservation
 from learner.rl.ppo import PPO
 from learner.rl.rollout import RolloutStorage
 from learner.rl.train import build_parser, collect_rollout, main
-from learner.vision.encoder import load_encoder
+from learner.vision.encoder import FrozenEncoder, load_encoder
 from learner.vision.pooling import SpatialSoftArgmax
 
 REQUIRED_METRICS = (
@@ -150,7 +152,23 @@ def test_keypoints_put_a_salient_patch_at_its_image_coordinates():
         SpatialSoftArgmax(dim=8, num_keypoints=2, num_patches=12)
 
 
-def test_keypoints_pooling_trains_its_scores_on_patch_tokens():
+@dataclass
+class PixelRollout:
+    """A 4-step rollout of 2 FrankaReach envs under a fresh pixels policy on the random-init encoder."""
+
+    encoder: FrozenEncoder
+    spec: ActorCriticSpec
+    model: ActorCritic
+    storage: RolloutStorage
+    first_obs: Any
+    next_obs: dict[str, torch.Tensor]
+    action_dim: int
+    state_dim: int
+
+
+def pixel_rollout(pooling: str = "embedding", asymmetric_critic: bool = False, **spec_fields) -> PixelRollout:
+    """asymmetric_critic: the critic reads the env's oracle state (critic_state_dim), which the policy observation
+    then carries; spec_fields: further ActorCriticSpec fields."""
     torch.set_num_threads(1)
     encoder = load_encoder("random")
     env = make_sim_env("FrankaReach", num_envs=2, image_size=encoder.image_size, seed=0, num_workers=1)
@@ -160,15 +178,24 @@ def test_keypoints_pooling_trains_its_scores_on_patch_tokens():
             env.action_dim,
             embed_dim=encoder.embed_dim,
             proprio_dim=env.proprio_dim,
-            pooling="keypoints",
-            num_tokens=encoder.config.num_patches,
+            pooling=pooling,
+            num_tokens=encoder.config.num_patches if pooling in TOKEN_POOLINGS else 0,
+            critic_state_dim=env.state_dim if asymmetric_critic else 0,
+            **spec_fields,
         )
         model = ActorCritic(spec)
-        to_policy_obs = PolicyObservation("pixels", encoder, "keypoints")
+        to_policy_obs = PolicyObservation("pixels", encoder, pooling, with_state=asymmetric_critic)
         storage = RolloutStorage(4, 2, spec.obs_shapes, env.action_dim)
-        next_obs = collect_rollout(env, model, storage, to_policy_obs(env.reset()), to_policy_obs, EpisodeWindow())
+        first_obs = env.reset()
+        next_obs = collect_rollout(env, model, storage, to_policy_obs(first_obs), to_policy_obs, EpisodeWindow())
     finally:
         env.close()
+    return PixelRollout(encoder, spec, model, storage, first_obs, next_obs, env.action_dim, env.state_dim)
+
+
+def test_keypoints_pooling_trains_its_scores_on_patch_tokens():
+    run = pixel_rollout("keypoints")
+    model, spec, storage, encoder, next_obs = run.model, run.spec, run.storage, run.encoder, run.next_obs
     assert set(storage.obs) == {"tokens", "proprio"}
     assert model.keypoints is not None
     assert model.embedding_projection.in_features == encoder.embed_dim + 2 * spec.num_keypoints
@@ -179,25 +206,8 @@ def test_keypoints_pooling_trains_its_scores_on_patch_tokens():
 
 
 def test_map_pooling_rollout_stores_patch_tokens_and_trains_the_query():
-    torch.set_num_threads(1)
-    encoder = load_encoder("random")
-    env = make_sim_env("FrankaReach", num_envs=2, image_size=encoder.image_size, seed=0, num_workers=1)
-    try:
-        spec = ActorCriticSpec(
-            "pixels",
-            env.action_dim,
-            embed_dim=encoder.embed_dim,
-            proprio_dim=env.proprio_dim,
-            pooling="map",
-            num_tokens=encoder.config.num_patches,
-        )
-        model = ActorCritic(spec)
-        to_policy_obs = PolicyObservation("pixels", encoder, "map")
-        storage = RolloutStorage(4, 2, spec.obs_shapes, env.action_dim)
-        first_obs = env.reset()
-        next_obs = collect_rollout(env, model, storage, to_policy_obs(first_obs), to_policy_obs, EpisodeWindow())
-    finally:
-        env.close()
+    run = pixel_rollout("map")
+    model, storage, encoder, first_obs, next_obs = run.model, run.storage, run.encoder, run.first_obs, run.next_obs
     assert set(storage.obs) == {"tokens", "proprio"}
     expected = torch.as_tensor(encoder.encode_tokens(first_obs.image)[:, 1:])  # the patch tokens, CLS left out
     torch.testing.assert_close(storage.obs["tokens"][0], expected)
@@ -211,34 +221,17 @@ def test_map_pooling_rollout_stores_patch_tokens_and_trains_the_query():
 def test_asymmetric_critic_reads_the_oracle_state_and_the_actor_pixels_only(tmp_path):
     """The critic's oracle state comes with every stored sample; the state decoder learns it back from the
     actor's own input encoding (the auxiliary loss), and neither is needed to act."""
-    torch.set_num_threads(1)
-    encoder = load_encoder("random")
-    env = make_sim_env("FrankaReach", num_envs=2, image_size=encoder.image_size, seed=0, num_workers=1)
-    try:
-        spec = ActorCriticSpec(
-            "pixels",
-            env.action_dim,
-            embed_dim=encoder.embed_dim,
-            proprio_dim=env.proprio_dim,
-            critic_state_dim=env.state_dim,
-            state_decoder=True,
-        )
-        model = ActorCritic(spec)
-        to_policy_obs = PolicyObservation("pixels", encoder, with_state=True)
-        storage = RolloutStorage(4, 2, spec.obs_shapes, env.action_dim)
-        first_obs = env.reset()
-        next_obs = collect_rollout(env, model, storage, to_policy_obs(first_obs), to_policy_obs, EpisodeWindow())
-    finally:
-        env.close()
+    run = pixel_rollout(asymmetric_critic=True, state_decoder=True)
+    model, spec, storage, first_obs, next_obs = run.model, run.spec, run.storage, run.first_obs, run.next_obs
     assert set(storage.obs) == {"embedding", "proprio", "state"}
     torch.testing.assert_close(storage.obs["state"][0], torch.as_tensor(first_obs.state))
-    assert model.critic[0].in_features == env.state_dim
+    assert model.critic[0].in_features == run.state_dim
     # The value follows the state alone; the actor, all that a deployed policy runs, needs no state.
     other_pixels = {**next_obs, "embedding": torch.randn_like(next_obs["embedding"])}
     torch.testing.assert_close(model.value(other_pixels), model.value(next_obs))
     assert not torch.equal(model.value({**next_obs, "state": next_obs["state"] + 1.0}), model.value(next_obs))
     actor_obs = {key: next_obs[key] for key in spec.actor_obs_shapes}
-    assert model.act_deterministic(actor_obs).shape == (2, env.action_dim)
+    assert model.act_deterministic(actor_obs).shape == (2, run.action_dim)
     with pytest.raises(KeyError, match="state"):
         model.value(actor_obs)
     ppo = PPO(model, PPOConfig(num_iterations=10, num_minibatches=2, lr_schedule="constant"))
