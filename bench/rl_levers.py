@@ -30,6 +30,10 @@ sys.path.insert(0, str(ROOT))
 from learner.metrics import format_duration, logged, read_metrics  # noqa: E402
 from learner.rl.checkpoint import latest_checkpoint  # noqa: E402
 
+ASYMMETRIC = ["--asymmetric-critic"]
+PREDICT = ["--predict-state"]
+KEYPOINTS = ["--pooling", "keypoints"]
+LR_3E4_STD_03 = ["--learning-rate", "3e-4", "--init-std", "0.3"]
 LEVERS = {
     "baseline": [],
     "map": ["--pooling", "map"],
@@ -44,34 +48,10 @@ LEVERS = {
     "map-std-0.3": ["--pooling", "map", "--init-std", "0.3"],
     "keypoints-lr-3e-4-std-0.3": ["--pooling", "keypoints", "--learning-rate", "3e-4", "--init-std", "0.3"],
     "keypoints-lr-1e-4-std-0.3": ["--pooling", "keypoints", "--learning-rate", "1e-4", "--init-std", "0.3"],
-    "asym-lr-3e-4-std-0.3": ["--asymmetric-critic", "--learning-rate", "3e-4", "--init-std", "0.3"],
-    "asym-keypoints-lr-3e-4-std-0.3": [
-        "--asymmetric-critic",
-        "--pooling",
-        "keypoints",
-        "--learning-rate",
-        "3e-4",
-        "--init-std",
-        "0.3",
-    ],
-    "asym-predict-lr-3e-4-std-0.3": [
-        "--asymmetric-critic",
-        "--predict-state",
-        "--learning-rate",
-        "3e-4",
-        "--init-std",
-        "0.3",
-    ],
-    "asym-predict-keypoints-lr-3e-4-std-0.3": [
-        "--asymmetric-critic",
-        "--predict-state",
-        "--pooling",
-        "keypoints",
-        "--learning-rate",
-        "3e-4",
-        "--init-std",
-        "0.3",
-    ],
+    "asym-lr-3e-4-std-0.3": [*ASYMMETRIC, *LR_3E4_STD_03],
+    "asym-keypoints-lr-3e-4-std-0.3": [*ASYMMETRIC, *KEYPOINTS, *LR_3E4_STD_03],
+    "asym-predict-lr-3e-4-std-0.3": [*ASYMMETRIC, *PREDICT, *LR_3E4_STD_03],
+    "asym-predict-keypoints-lr-3e-4-std-0.3": [*ASYMMETRIC, *PREDICT, *KEYPOINTS, *LR_3E4_STD_03],
     "oracle": ["--obs-kind", "oracle"],
     "oracle-lr-1e-4": ["--obs-kind", "oracle", "--learning-rate", "1e-4"],
     "oracle-std-0.3": ["--obs-kind", "oracle", "--init-std", "0.3"],
