@@ -120,16 +120,19 @@ class RecorderNodeConfig:
     """How often the graph is polled for new topics and changed publishers."""
     depth: int = 100
     """Keep-last depth of every subscription: how many messages may queue before the recorder drops."""
-    chunk_size: int = WriterConfig.chunk_size
-    """See WriterConfig.chunk_size."""
+    chunk_size: int = 4 << 20
+    """See WriterConfig.chunk_size. Larger than the writer's default because every closed chunk adds an entry (a few
+    KB with tens of topics) to the file's chunk index, which stays in memory until the file closes; a chunk still
+    closes after `max_chunk_age_s`, so a SIGKILL loses no more time than with small chunks."""
     max_chunk_age_s: float = WriterConfig.max_chunk_age_s
     """See WriterConfig.max_chunk_age_s."""
     max_file_bytes: int = 1 << 30
-    """See WriterConfig.max_file_bytes; 0: one file. The recorder splits at 1 GiB by default because a file's
-    chunk index stays in memory until the file is closed, growing with every chunk written (a few KB a chunk
-    with tens of topics): one endless file makes a long recording's memory grow without bound."""
-    max_file_duration_s: float = 0.0
-    """See WriterConfig.max_file_duration_s."""
+    """See WriterConfig.max_file_bytes; 0: no split by size."""
+    max_file_duration_s: float = 600.0
+    """See WriterConfig.max_file_duration_s; 0: no split by duration. Together with the size split this bounds the
+    recorder's memory: a file holds at most max_file_duration_s / max_chunk_age_s chunks closed by age plus
+    max_file_bytes x compression ratio / chunk_size closed by size, and its index is freed when it closes. A size
+    split alone does not bound it, since slow topics fill a file in days of one-second chunks."""
     progress_period_s: float = 5.0
     """How often a progress line (messages, MB) is logged; 0: never."""
 
