@@ -215,6 +215,11 @@ class CleanUpDeadline:
         self._sigterm_handler = signal.getsignal(signal.SIGTERM)
         if self._sigterm_handler == signal.SIG_DFL:
             signal.signal(signal.SIGTERM, lambda signum, frame: None)
+        # `node &` in a script without job control starts the process with SIGINT ignored, and CPython then
+        # installs no handler of its own: rclpy's would still stop the node, but unseen here, so it would exit 0
+        # (finished) instead of 130 (stopped). SIGINT stops a node however it was started.
+        if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
         read_fd, self._write_fd = os.pipe()
         os.set_blocking(self._write_fd, False)
         self._wakeup_fd = signal.set_wakeup_fd(self._write_fd)

@@ -85,6 +85,22 @@ def test_sigterm_stops_cleanly(listener, tmp_path):
     assert seconds < 3
 
 
+def test_sigint_stops_a_node_started_with_sigint_ignored_as_stopped(listener, tmp_path):
+    """`node &` in a script without job control starts the node with SIGINT ignored, which CPython then leaves
+    alone; rclpy's handler still stops the node on SIGINT, and it must say it was stopped (130), not finished (0),
+    or a supervisor takes it as done."""
+    ros_args = ["--ros-args", "-r", "__ns:=/t4"]
+    talker = start_piped(
+        ["sh", "-c", 'trap "" INT; exec "$0" "$@"', sys.executable, str(TALKER), *ros_args],
+        dict(os.environ, ROS_LOG_DIR=str(tmp_path / "ros_log")),
+    )
+    listener.listen("/t4/count")
+    assert listener.spin_until(lambda: listener.messages["/t4/count"], timeout=20)
+    returncode, seconds, output = stop(talker, signal.SIGINT)
+    assert returncode == 128 + signal.SIGINT, output
+    assert seconds < 3
+
+
 @pytest.mark.parametrize(
     "hang_in, sig, stack", [("clean_up", signal.SIGINT, "in destroy_node"), ("callback", signal.SIGTERM, "in on_image")]
 )
