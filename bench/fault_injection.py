@@ -122,10 +122,16 @@ def main() -> None:
     parser.add_argument("--kill-at", type=float, default=0.5, help="fraction of the budget trained when killed")
     parser.add_argument("--timeout", type=float, default=1800, help="seconds one run may take")
     parser.add_argument("--out", type=Path, help="keep the run directories here (default: a temporary one)")
+    parser.add_argument(
+        "--domain-id",
+        type=int,
+        help="ROS_DOMAIN_ID of every run (default: random 1-101); pick one apart from "
+        "another graph running on this machine",
+    )
     args = parser.parse_args()
     out = args.out or Path(tempfile.mkdtemp(prefix="fault-injection-"))
     out.mkdir(parents=True, exist_ok=True)
-    domain = random.randint(1, 101)
+    domain = args.domain_id if args.domain_id is not None else random.randint(1, 101)
     results = []
     for case in args.cases:
         pixels = case in PIXEL_CASES
