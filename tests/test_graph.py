@@ -1,21 +1,18 @@
 """The actor-learner graph in real processes over real DDS with real PyBullet (oracle FrankaReach, small):
-it trains (versions increase, metrics and evaluation written), every action answers the step it was computed
-for, a SIGKILLed sim node is restarted by the supervisor while the learner carries on, and a SIGKILLed learner
-resumes from its newest checkpoint."""
+it trains (versions increase, metrics and evaluation written) and every action answers the step it was computed
+for. The graph's helpers (small_graph, rows, diagnostics) serve the other graph tests; kills are in
+test_graph_kills.py."""
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
-from ros_helpers import REPO, start_supervisor, stop_process, supervisor_events, wait_exit, wait_for
+from ros_helpers import REPO, start_supervisor, wait_exit
 
 from learner.metrics import read_metrics
-from nodes.learner_node import read_published_version
 
 
 def small_graph(tmp_path: Path, total_steps: int, **overrides) -> Path:
@@ -115,53 +112,3 @@ def test_oracle_graph_trains_with_exact_pairing(tmp_path):
         assert not any(name.startswith("malformed/") for name in sim | actor)
     learner = diagnostics(run_dir, "learner")
     assert learner["counters/chunks_accepted"] == 10 and "counters/chunks_dropped_lag" not in learner
-
-
-def test_killed_sim_node_and_learner_are_restarted_and_learning_goes_on(tmp_path):
-    run_dir = tmp_path / "run"
-    supervisor = start_supervisor(small_graph(tmp_path, total_steps=100_000), run_dir)
-    try:
-        assert wait_for(lambda: len(rows(run_dir)) >= 1, 90), "no update before the kill"
-        sim0 = next(e["pid"] for e in supervisor_events(run_dir) if e["event"] == "start" and e["process"] == "sim0")
-        os.kill(sim0, signal.SIGKILL)
-        assert wait_for(
-            lambda: sum(e["event"] == "start" and e["process"] == "sim0" for e in supervisor_events(run_dir)) == 2, 30
-        ), "sim0 was not restarted"
-        restarted_at = time.time()
-        # The learner goes on updating, and the restarted sim node is driven again.
-        version_at_restart = rows(run_dir)[-1]["version"]
-        assert wait_for(lambda: rows(run_dir)[-1]["version"] >= version_at_restart + 3, 90)
-        assert wait_for(
-            lambda: (
-                diagnostics(run_dir, "sim0_sim").get("counters/actions_applied", 0) > 20
-                and (run_dir / "metrics" / "diagnostics" / "sim0_sim.json").stat().st_mtime > restarted_at
-            ),
-            30,
-        )
-        # A SIGKILLed learner restarts from its newest checkpoint; its versions jump past those it may have
-        # published since, so the actors accept them and training goes on.
-        learner = next(
-            e["pid"] for e in supervisor_events(run_dir) if e["event"] == "start" and e["process"] == "learner"
-        )
-        os.kill(learner, signal.SIGKILL)
-        checkpointed = max(int(p.stem.split("_")[1]) for p in (run_dir / "checkpoints").glob("iter_*.json"))
-        # The kill can fall between publishing a version and checkpointing it: the dead learner's last version,
-        # read before its successor publishes any.
-        published = read_published_version(run_dir / "checkpoints" / "published_version.json")
-        assert published is not None and published >= checkpointed
-        assert wait_for(
-            lambda: sum(e["event"] == "start" and e["process"] == "learner" for e in supervisor_events(run_dir)) == 2,
-            30,
-        ), "the learner was not restarted"
-
-        def resumed():  # rows of the new learner: past every version the old one published
-            return [r for r in rows(run_dir) if r["version"] > published]
-
-        assert wait_for(lambda: len(resumed()) >= 2, 90), "no updates after the learner restart"
-        # It starts at max(checkpoint + checkpoint_every (2), last published + 1); its first update is one more.
-        first_version = max(checkpointed + 2, published + 1) + 1
-        assert resumed()[0]["iteration"] == checkpointed + 1 and resumed()[0]["version"] == first_version
-    finally:
-        returncode, output = stop_process(supervisor, timeout=60)
-    assert returncode == 0, output
-    assert not any(e["event"] == "give_up" for e in supervisor_events(run_dir))

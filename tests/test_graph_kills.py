@@ -48,24 +48,28 @@ def starts(run_dir: Path, process: str) -> list[dict]:
 
 @dataclass
 class Kill:
+    process: str
+    """The supervised process to kill."""
     ready: Callable[[], bool]
     """When to kill."""
     killed: Callable[[], None] = lambda: None
     """Called right after the kill (to look at what the killed process left)."""
 
 
-def kill_mid_run(config: Path, run_dir: Path, process: str, *kills: Kill) -> float:
-    """Runs the graph and SIGKILLs `process` at each of `kills` in turn, each time once the supervisor restarted
-    the one before; waits for the run to finish -> when the process was last restarted (time.time()). Fails
-    unless each kill was restarted, nothing else ended but the learner with 0 (the others stopped at the end), and
-    the learner trained on its whole budget and evaluated."""
+def kill_mid_run(config: Path, run_dir: Path, *kills: Kill) -> dict[str, float]:
+    """Runs the graph and SIGKILLs each of `kills` in turn, each time once the supervisor restarted the one
+    before; waits for the run to finish -> process: when it was last restarted (time.time()). Fails unless each
+    kill was restarted, nothing else ended but the learner with 0 (the others stopped at the end), and the
+    learner trained on its whole budget and evaluated."""
     supervisor = start_supervisor(config, run_dir)
     try:
-        for k, kill in enumerate(kills, start=2):
-            assert wait_for(kill.ready, 120), f"not ready to kill {process} ({k - 1}. time)"
-            os.kill(starts(run_dir, process)[-1]["pid"], signal.SIGKILL)
+        for k, kill in enumerate(kills, start=1):
+            assert wait_for(kill.ready, 120), f"not ready to kill {kill.process} (kill {k})"
+            started = len(starts(run_dir, kill.process))
+            os.kill(starts(run_dir, kill.process)[-1]["pid"], signal.SIGKILL)
             kill.killed()
-            assert wait_for(lambda n=k: len(starts(run_dir, process)) == n, 30), f"{process} was not restarted"
+            restarted = wait_for(lambda p=kill.process, n=started + 1: len(starts(run_dir, p)) == n, 30)
+            assert restarted, f"{kill.process} was not restarted"
         output = wait_exit(supervisor, timeout=180)
     finally:
         if supervisor.poll() is None:
@@ -73,12 +77,12 @@ def kill_mid_run(config: Path, run_dir: Path, process: str, *kills: Kill) -> flo
     assert supervisor.returncode == 0 and "exit learner returncode=0" in output, output[-5000:]
     events = supervisor_events(run_dir)
     exits = [(e["process"], e["returncode"]) for e in events if e["event"] == "exit"]
-    assert exits == [(process, -signal.SIGKILL)] * len(kills) + [("learner", 0)], exits
+    assert exits == [(kill.process, -signal.SIGKILL) for kill in kills] + [("learner", 0)], exits
     learner = json.loads(config.read_text())["learner"]
     final = json.loads((run_dir / "eval.json").read_text())["final (deterministic)"]
     assert final["env_steps"] == learner["total_steps"], final
     assert final["iterations"] == learner["total_steps"] // learner["samples_per_update"], final
-    return starts(run_dir, process)[-1]["time"]
+    return {kill.process: starts(run_dir, kill.process)[-1]["time"] for kill in kills}
 
 
 def written_after(run_dir: Path, source: str, when: float) -> dict:
@@ -92,22 +96,23 @@ def trained(run_dir: Path) -> bool:
 
 
 @pytest.mark.timeout(240)
-def test_killed_sim_node_is_restarted_and_the_run_finishes(tmp_path):
+def test_killed_sim_node_then_actor_are_restarted_and_the_run_finishes(tmp_path):
     run_dir = tmp_path / "run"
-    restarted_at = kill_mid_run(
-        one_sim_graph(tmp_path, recorder=False), run_dir, "sim0", Kill(lambda: trained(run_dir))
-    )
-    assert written_after(run_dir, "sim0_sim", restarted_at)["counters/actions_applied"] > 0
+    config = one_sim_graph(tmp_path, recorder=False)
 
+    def restarted_sim_stepped_a_chunk() -> bool:
+        path = run_dir / "metrics" / "diagnostics" / "sim0_sim.json"
+        return (
+            path.stat().st_mtime > starts(run_dir, "sim0")[-1]["time"]
+            and diagnostics(run_dir, "sim0_sim").get("counters/actions_applied", 0) > HORIZON
+        )
 
-@pytest.mark.timeout(240)
-def test_killed_actor_is_restarted_and_the_run_finishes(tmp_path):
-    run_dir = tmp_path / "run"
     restarted_at = kill_mid_run(
-        one_sim_graph(tmp_path, recorder=False), run_dir, "actor0", Kill(lambda: trained(run_dir))
+        config, run_dir, Kill("sim0", lambda: trained(run_dir)), Kill("actor0", restarted_sim_stepped_a_chunk)
     )
+    assert written_after(run_dir, "sim0_sim", restarted_at["sim0"])["counters/actions_applied"] > 0
     # The new actor took the newest weights (transient local) and its chunks trained the rest of the run.
-    actor = written_after(run_dir, "actor0", restarted_at)
+    actor = written_after(run_dir, "actor0", restarted_at["actor0"])
     assert actor["counters/chunks_sent"] >= 1 and actor.get("counters/weights_rejected", 0) == 0, actor
 
 
@@ -119,7 +124,7 @@ def test_killed_recorder_is_restarted_and_both_bags_are_readable(tmp_path):
         return trained(run_dir) and any(p.stat().st_size > 0 for p in (run_dir / "bag").glob("*.mcap"))
 
     # Off the training path, the run does not wait for the new recorder: enough updates that it starts recording.
-    kill_mid_run(one_sim_graph(tmp_path, updates=8 * UPDATES), run_dir, "recorder", Kill(recording))
+    kill_mid_run(one_sim_graph(tmp_path, updates=8 * UPDATES), run_dir, Kill("recorder", recording))
     # The killed recorder's bag keeps what it had written; the restarted one records into a bag of its own.
     killed, restarted = BagReader(run_dir / "bag").message_counts(), BagReader(run_dir / "bag_1").message_counts()
     assert sum(killed.values()) > 0 and restarted.get("/sim0/env_step", 0) > 0, (killed, restarted)
@@ -143,9 +148,9 @@ def test_learner_killed_before_and_after_its_first_checkpoint_and_in_its_evaluat
     def evaluating() -> bool:
         return "final evaluation:" in (run_dir / "logs" / "learner.log").read_text()
 
-    before_checkpoint = Kill(lambda: trained(run_dir), killed)
-    after_checkpoint = Kill(lambda: any(checkpoints.glob("iter_*.json")), killed)
-    kill_mid_run(config, run_dir, "learner", before_checkpoint, after_checkpoint, Kill(evaluating, killed))
+    before_checkpoint = Kill("learner", lambda: trained(run_dir), killed)
+    after_checkpoint = Kill("learner", lambda: any(checkpoints.glob("iter_*.json")), killed)
+    kill_mid_run(config, run_dir, before_checkpoint, after_checkpoint, Kill("learner", evaluating, killed))
     (none, first_version), (checkpointed, second_version), (last, _) = left
     assert none == 0 and checkpointed == CHECKPOINT_EVERY and last == UPDATES, left
     metrics = rows(run_dir)
@@ -170,5 +175,5 @@ def test_killed_encoder_is_restarted_and_the_pixel_run_finishes(tmp_path):
     data["learner"]["eval_episodes"] = 0
     data["parameters"]["encoder"] = {"diagnostics_period_s": 1.0}
     config.write_text(json.dumps(data))
-    restarted_at = kill_mid_run(config, run_dir, "encoder", Kill(lambda: trained(run_dir)))
-    assert written_after(run_dir, "encoder", restarted_at)["counters/images_encoded"] > 0
+    restarted_at = kill_mid_run(config, run_dir, Kill("encoder", lambda: trained(run_dir)))
+    assert written_after(run_dir, "encoder", restarted_at["encoder"])["counters/images_encoded"] > 0

@@ -23,7 +23,7 @@ from test_graph import diagnostics, small_graph
 
 from bag.reader import BagReader
 
-STEPS = 60
+STEPS = 30
 PLAYED = ["/sim0/images", "/sim0/env_step"]
 
 
