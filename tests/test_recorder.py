@@ -43,9 +43,11 @@ pubs = {"/latched": node.create_publisher(String, "/latched", latched),
         "/joint_states": node.create_publisher(JointState, "/joint_states", 10),
         "/commands": node.create_publisher(Float64MultiArray, "/commands", 10),
         "/actions": node.create_publisher(ActionBatch, "/actions", 10)}
-awaited = [pubs[t] for t in sys.argv[4].split(",")] if len(sys.argv) > 4 else list(pubs.values())
+# Subscribers wanted per topic before publishing: a topic named twice needs two.
+names = sys.argv[4].split(",") if len(sys.argv) > 4 else list(pubs)
+awaited = {t: names.count(t) for t in names}
 deadline = time.time() + 20
-while any(p.get_subscription_count() == 0 for p in awaited) and time.time() < deadline:
+while any(pubs[t].get_subscription_count() < n for t, n in awaited.items()) and time.time() < deadline:
     rclpy.spin_once(node, timeout_sec=0.05)
 time.sleep(0.5)
 print("publishing", flush=True)
@@ -300,7 +302,7 @@ def test_listed_topics_only_and_a_restart_records_beside_the_first_bag(tmp_path)
         bag_dir, tmp_path, topics=["/joint_states:sensor_msgs/msg/JointState", "/commands"], all_topics="false"
     )
     second = start_recorder(bag_dir, tmp_path, topics=["/commands:std_msgs/msg/Float64MultiArray"], all_topics="false")
-    pub = publish(tmp_path, count=20)
+    pub = publish(tmp_path, count=20, awaited=["/joint_states", "/commands", "/commands"])
     out, _ = pub.communicate(timeout=60)
     assert pub.returncode == 0, out
     time.sleep(0.5)
