@@ -11,8 +11,9 @@ encoder). A process is killed once the learner has trained on --kill-at of the b
 its first update). Each run must finish its budget (the learner exits 0 after its final evaluation) with a
 success rate within 5 points of the undisturbed run of the same kind.
 
-Per case: whether it finished, final success rate and its difference from the undisturbed mean, the time from
-the kill to the killed process's restart (`restart_s`) and to the learner's next metrics row trained on new
+Per case: whether it finished, final success rate and its difference from the undisturbed mean and from the
+undisturbed run of the same seed (where --seeds has it; --kill-seeds runs the kills on other seeds), the time
+from the kill to the killed process's restart (`restart_s`) and to the learner's next metrics row trained on new
 samples after the restart (`recover_s`), and wall time. Prints one JSON line; --out DIR keeps the runs.
 """
 
@@ -111,6 +112,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", nargs="+", default=[*ORACLE_CASES, *PIXEL_CASES])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="seeds of the undisturbed runs")
+    parser.add_argument(
+        "--kill-seeds", type=int, nargs="+", help="seeds of the runs with a kill (default: the first of --seeds)"
+    )
     parser.add_argument("--total-steps", type=int, default=300_000, help="oracle runs' budget")
     parser.add_argument("--pixel-total-steps", type=int, default=30_000, help="pixel runs' budget")
     parser.add_argument(
@@ -142,7 +146,7 @@ def main() -> None:
         base.update(domain_id=domain, restart={"backoff_s": 0.5})
         if args.init_std is not None:
             base["init_std"] = args.init_std
-        for seed in args.seeds if case.startswith("undisturbed") else args.seeds[:1]:
+        for seed in args.seeds if case.startswith("undisturbed") else args.kill_seeds or args.seeds[:1]:
             config = {**base, "seed": seed}
             result = run_case(case, config, out / f"{case}-seed{seed}", args.kill_at, args.timeout)
             result["seed"] = seed
@@ -153,10 +157,13 @@ def main() -> None:
         if not reference_rates:
             continue
         mean = sum(reference_rates) / len(reference_rates)
+        same_seed = {r["seed"]: r["success_rate"] for r in results if r["case"] == reference and "success_rate" in r}
         for r in results:
             if (r["case"] in PIXEL_CASES) == (kind == "pixels") and "success_rate" in r:
                 r["success_minus_undisturbed"] = round(r["success_rate"] - mean, 3)
                 r["within_5_points"] = abs(r["success_rate"] - mean) <= 0.05
+                if r["seed"] in same_seed:  # the graph is not deterministic, but a seed's task draws are the same
+                    r["success_minus_same_seed"] = round(r["success_rate"] - same_seed[r["seed"]], 3)
     settings = {"total_steps": args.total_steps, "pixel_total_steps": args.pixel_total_steps, "init_std": args.init_std}
     print(json.dumps({"bench": "fault_injection", "cpu": cpu_description(), **settings, "runs": results}))
 
