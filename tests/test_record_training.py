@@ -82,7 +82,10 @@ def test_recorded_training_run_decodes_and_weights_verify(tmp_path):
         bytes.fromhex((run_dir / "weights.key").read_text().strip()), (run_dir / "run_id").read_text().strip()
     )
     recorded = [w.version for w in weights]
-    assert recorded == sorted(recorded) and recorded[-1] == versions[-1] and 0 in recorded, recorded
+    # Not necessarily from version 0: the weights' latched history is one message, and in this tiny run the
+    # learner's first update can come before discovery has matched the recorder to its new weights publisher
+    # (seen under load: [1, 2] and [2]); the recorder then gets the newest version, as rosbag2 would.
+    assert recorded and recorded == sorted(recorded) and recorded[-1] == versions[-1], recorded
     previous = None
     for msg in weights:
         verified = verify_weights(msg, key, newer_than=previous)
