@@ -85,10 +85,17 @@ def kill_mid_run(config: Path, run_dir: Path, *kills: Kill) -> dict[str, float]:
     return {kill.process: starts(run_dir, kill.process)[-1]["time"] for kill in kills}
 
 
+def diagnostics_since(run_dir: Path, source: str, when: float) -> dict | None:
+    """The diagnostics of `source` if they were written after `when` (by the restarted process), else None."""
+    written = (run_dir / "metrics" / "diagnostics" / f"{source}.json").stat().st_mtime > when
+    return diagnostics(run_dir, source) if written else None
+
+
 def written_after(run_dir: Path, source: str, when: float) -> dict:
     """The diagnostics of `source`, asserted written after `when` (by the restarted process)."""
-    assert (run_dir / "metrics" / "diagnostics" / f"{source}.json").stat().st_mtime > when
-    return diagnostics(run_dir, source)
+    figures = diagnostics_since(run_dir, source, when)
+    assert figures is not None, f"{source} wrote no diagnostics after its restart"
+    return figures
 
 
 def trained(run_dir: Path) -> bool:
@@ -101,11 +108,8 @@ def test_killed_sim_node_then_actor_are_restarted_and_the_run_finishes(tmp_path)
     config = one_sim_graph(tmp_path, recorder=False)
 
     def restarted_sim_stepped_a_chunk() -> bool:
-        path = run_dir / "metrics" / "diagnostics" / "sim0_sim.json"
-        return (
-            path.stat().st_mtime > starts(run_dir, "sim0")[-1]["time"]
-            and diagnostics(run_dir, "sim0_sim").get("counters/actions_applied", 0) > HORIZON
-        )
+        figures = diagnostics_since(run_dir, "sim0_sim", starts(run_dir, "sim0")[-1]["time"])
+        return figures is not None and figures.get("counters/actions_applied", 0) > HORIZON
 
     restarted_at = kill_mid_run(
         config, run_dir, Kill("sim0", lambda: trained(run_dir)), Kill("actor0", restarted_sim_stepped_a_chunk)
