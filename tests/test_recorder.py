@@ -23,7 +23,7 @@ N = 60
 # fourth argument, comma-separated), plus one latched 1 MiB PolicyWeights on /weights published before anyone
 # listens.
 PUBLISHER = r"""
-import sys, time, array
+import collections, sys, time, array
 import rclpy
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, DurabilityPolicy
@@ -44,8 +44,7 @@ pubs = {"/latched": node.create_publisher(String, "/latched", latched),
         "/commands": node.create_publisher(Float64MultiArray, "/commands", 10),
         "/actions": node.create_publisher(ActionBatch, "/actions", 10)}
 # Subscribers wanted per topic before publishing: a topic named twice needs two.
-names = sys.argv[4].split(",") if len(sys.argv) > 4 else list(pubs)
-awaited = {t: names.count(t) for t in names}
+awaited = collections.Counter(sys.argv[4].split(",") if len(sys.argv) > 4 else list(pubs))
 deadline = time.time() + 20
 while any(pubs[t].get_subscription_count() < n for t, n in awaited.items()) and time.time() < deadline:
     rclpy.spin_once(node, timeout_sec=0.05)
@@ -166,12 +165,15 @@ def recorded(tmp_path_factory):
     tmp_path = tmp_path_factory.mktemp("rec")
     bag_dir = tmp_path / "bag"
     recorder = start_recorder(bag_dir, tmp_path)
-    before = time.time_ns()
-    pub = publish(tmp_path)
-    out, _ = pub.communicate(timeout=60)
-    assert pub.returncode == 0, out
-    time.sleep(0.5)
-    assert stop_process(recorder)[0] == 128 + signal.SIGINT, (tmp_path / "recorder.log").read_text()
+    try:
+        before = time.time_ns()
+        pub = publish(tmp_path)
+        out, _ = pub.communicate(timeout=60)
+        assert pub.returncode == 0, out
+        time.sleep(0.5)
+    finally:  # a failed publisher must not leave the recorder running
+        returncode = stop_process(recorder)[0]
+    assert returncode == 128 + signal.SIGINT, (tmp_path / "recorder.log").read_text()
     return bag_dir, before, time.time_ns()
 
 
