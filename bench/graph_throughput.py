@@ -1,6 +1,7 @@
 """Throughput of the ROS graph against the same work in one process, side by side in one run.
 
     nice -n 10 .venv/bin/python bench/graph_throughput.py --encoder random --seconds 40
+    .venv/bin/python bench/graph_throughput.py --encoder default --pooling map     # tokens through the graph
 
 1. one process: sim (num_sims worker processes x envs_per_sim envs) -> encoder -> policy, lock step;
 2. the graph under deploy/supervisor.py: num_sims sim nodes, one encoder node, actors, learner (no updates:
@@ -9,7 +10,9 @@
 3. the encoder node alone, driven by this process as num_sims lock-step sims as fast as it answers, against
    the same encoder's offline forward on batches of the same size.
 Prints one JSON line: env steps/s both ways and their ratio (goal >= 0.95), encoder images/s both ways and
-their ratio (goal >= 0.9), step latency.
+their ratio (goal >= 0.9), step latency. With a token pooling (--pooling map or keypoints) the policy pools the
+patch tokens itself: the encoder node sends TokenBatch, the offline encoder makes tokens, and the actors' chunks
+carry them.
 """
 
 import argparse
@@ -29,12 +32,14 @@ sys.path.insert(0, str(REPO))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from bench.machine import cpu_description  # noqa: E402
 from bench.supervised import start_supervisor  # noqa: E402
+from learner.rl.config import POOLINGS, TOKEN_POOLINGS  # noqa: E402
 
 
 def one_process(args) -> float:
     """Env steps/s of sim -> encoder -> policy in this process (the sim split over num_sims workers)."""
-    from learner.rl.actor_critic import ActorCritic, ActorCriticSpec
+    from learner.rl.actor_critic import ActorCritic, pixels_spec
     from learner.rl.observation import PolicyObservation
     from learner.vision.encoder import load_encoder
     from sim import EnvConfig, make_vec_env
@@ -45,10 +50,8 @@ def one_process(args) -> float:
     env = make_vec_env(
         EnvConfig(task=args.task, num_envs=n, image_size=args.image_size, seed=0), num_workers=args.num_sims
     )
-    policy = ActorCritic(
-        ActorCriticSpec("pixels", env.action_dim, embed_dim=encoder.embed_dim, proprio_dim=env.proprio_dim)
-    )
-    to_obs = PolicyObservation("pixels", encoder)
+    policy = ActorCritic(pixels_spec(env.action_dim, env.proprio_dim, encoder, args.pooling))
+    to_obs = PolicyObservation("pixels", encoder, args.pooling)
     try:
         obs = to_obs(env.reset())
         steps, started = 0, None
@@ -105,6 +108,7 @@ def graph(args, work: Path) -> dict:
         "envs_per_sim_node": args.envs_per_sim,
         "image_size": args.image_size,
         "encoder": args.encoder,
+        "pooling": args.pooling,
         "recorder": False,
         "domain_id": int(os.environ["ROS_DOMAIN_ID"]),
         "learner": {"total_steps": 10**9, "samples_per_update": 10**8, "eval_episodes": 0},
@@ -132,12 +136,14 @@ def graph(args, work: Path) -> dict:
 def encoder_node(args, work: Path) -> float:
     """Images/s of the encoder node when num_sims lock-step senders feed it as fast as it answers."""
     import rclpy
-    from precontrol_interfaces.msg import EmbeddingBatch, ImageBatch
+    from precontrol_interfaces.msg import EmbeddingBatch, ImageBatch, TokenBatch
     from rclpy.executors import SingleThreadedExecutor
 
     from msgs_py.steps import image_batch_msg
-    from msgs_py.topics import EMBEDDINGS, IMAGES
+    from msgs_py.topics import EMBEDDINGS, IMAGES, TOKENS
     from nodes.graph import STEP_QOS
+
+    tokens = args.pooling in TOKEN_POOLINGS
 
     namespaces = [f"/bench{k}" for k in range(args.num_sims)]
     env = {k: v for k, v in os.environ.items() if k != "_ROS_WHEELS_BOOTSTRAP_COMPLETE"}
@@ -154,6 +160,8 @@ def encoder_node(args, work: Path) -> float:
             f"sim_namespaces:={json.dumps(namespaces)}",
             "-p",
             f"max_batch:={args.num_sims * args.envs_per_sim}",
+            "-p",
+            f"output:={'tokens' if tokens else 'embeddings'}",
         ],
         cwd=REPO,
         env=env,
@@ -178,8 +186,9 @@ def encoder_node(args, work: Path) -> float:
         sequence[ns] += 1
         send(ns)
 
+    answer_type, answer_topic = (TokenBatch, TOKENS) if tokens else (EmbeddingBatch, EMBEDDINGS)
     for ns in namespaces:
-        bench.create_subscription(EmbeddingBatch, f"{ns}/{EMBEDDINGS}", lambda m, ns=ns: on_embeddings(ns, m), STEP_QOS)
+        bench.create_subscription(answer_type, f"{ns}/{answer_topic}", lambda m, ns=ns: on_embeddings(ns, m), STEP_QOS)
     try:
         deadline = time.monotonic() + 60
         while answered["images"] == 0 and time.monotonic() < deadline:
@@ -215,7 +224,10 @@ def offline_encoder(args) -> float:
     while time.monotonic() < deadline:
         if started is None and time.monotonic() > deadline - args.seconds:
             started, images = time.monotonic(), 0
-        encoder.encode(batch)
+        if args.pooling in TOKEN_POOLINGS:
+            encoder.encode_tokens(batch)
+        else:
+            encoder.encode(batch)
         images += len(batch)
     return images / (time.monotonic() - started)
 
@@ -227,6 +239,7 @@ def main() -> None:
     parser.add_argument("--envs-per-sim", type=int, default=16)
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--encoder", default="random")
+    parser.add_argument("--pooling", default="embedding", choices=POOLINGS, help="the policy's (PolicySetup.pooling)")
     parser.add_argument("--seconds", type=float, default=30.0, help="measuring window of each part")
     parser.add_argument("--warmup", type=float, default=5.0)
     parser.add_argument(
@@ -254,6 +267,8 @@ def main() -> None:
                 "envs_per_sim": args.envs_per_sim,
                 "image_size": args.image_size,
                 "encoder": args.encoder,
+                "pooling": args.pooling,
+                "cpu": cpu_description(),
                 "one_process_env_steps_per_s": round(reference, 1),
                 "graph_env_steps_per_s": round(ros["env_steps_per_s"], 1),
                 "graph_vs_one_process": round(ros["env_steps_per_s"] / reference, 3),

@@ -1,8 +1,10 @@
 """ROS transport figures with precontrol's conversions, between two processes on one machine:
 - sensor_msgs/Image rgb8 round trip (numpy_to_image -> DDS -> image_to_numpy -> small reply), 64/128/224 px;
 - 1 MB policy weights broadcast: pack_weights (safetensors + HMAC) -> WEIGHTS_QOS topic -> verify_weights;
-- conversion cost of graph-sized messages: an ImageBatch of 8 x 224x224 and a RolloutChunk of 32 steps x 8
-  envs of embedding (384) + proprio (9), each to the message and back (including CDR serialisation).
+- conversion cost of graph-sized messages: an ImageBatch of 8 x 224x224, a RolloutChunk of 32 steps x 8
+  envs of embedding (384) + proprio (9), the default encoder's outputs for 16 envs (EmbeddingBatch 16 x 192;
+  TokenBatch 16 x 64 x 192 in half precision) and a RolloutChunk of 32 steps x 16 envs of those tokens + proprio
+  (18), each to the message and back (including CDR serialisation).
 Prints one JSON line.  Usage: deploy/env.sh sourced, then `python bench/ros_transport.py [--count N]`.
 """
 
@@ -32,7 +34,14 @@ from std_msgs.msg import Float64MultiArray  # noqa: E402
 from msgs_py.image import numpy_to_image  # noqa: E402
 from msgs_py.image_codec import image_to_numpy  # noqa: E402
 from msgs_py.rollout import read_rollout, rollout_msg  # noqa: E402
-from msgs_py.steps import image_batch_msg, read_image_batch  # noqa: E402
+from msgs_py.steps import (  # noqa: E402
+    embedding_batch_msg,
+    image_batch_msg,
+    read_embedding_batch,
+    read_image_batch,
+    read_token_batch,
+    token_batch_msg,
+)
 from msgs_py.weights import pack_weights, verify_weights  # noqa: E402
 from msgs_py.weights_key import KEY_ENV, load_weights_key, new_weights_key  # noqa: E402
 from nodes.base import run_node  # noqa: E402
@@ -74,9 +83,19 @@ def time_conversions(repeats: int = 20) -> dict:
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (8, 224, 224, 3), dtype=np.uint8)
     rollout = random_rollout(rng, 32, 8, {"embedding": 384, "proprio": 9}, 7, episodes=4)
+    embeddings = rng.standard_normal((16, 192)).astype(np.float32)
+    tokens = rng.standard_normal((16, 64, 192)).astype(np.float32)
+    token_shapes = {"tokens": (64, 192), "proprio": (18,)}
+    token_rollout = random_rollout(rng, 32, 16, token_shapes, 9, episodes=4)
     cases = {
         "image_batch_8x224": (lambda: image_batch_msg(0, images), read_image_batch),
         "rollout_32x8x393": (lambda: rollout_msg(rollout), read_rollout),
+        "embedding_batch_16x192": (lambda: embedding_batch_msg(0, embeddings, "default"), read_embedding_batch),
+        "token_batch_16x64x192_fp16": (lambda: token_batch_msg(0, tokens, "default"), read_token_batch),
+        "rollout_32x16_tokens_64x192": (
+            lambda: rollout_msg(token_rollout),
+            lambda msg: read_rollout(msg, obs_shapes=token_shapes),
+        ),
     }
     results = {}
     for name, (build, read) in cases.items():

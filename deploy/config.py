@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from learner.rl.config import PolicySetup
-from msgs_py.topics import ACTIONS, EMBEDDINGS, ENV_STEP, IMAGES, METRICS, ROLLOUTS, sim_namespace
+from learner.rl.config import TOKEN_POOLINGS, PolicySetup
+from msgs_py.topics import ACTIONS, EMBEDDINGS, ENV_STEP, IMAGES, METRICS, ROLLOUTS, TOKENS, sim_namespace
 from nodes.parameters import ROLE_PARAMETERS, check_role_parameters
 
 REPO = Path(__file__).resolve().parents[1]
@@ -47,7 +47,7 @@ class RestartPolicy:
 @dataclass
 class RunConfig(PolicySetup):
     """One run of the actor-learner graph. The policy's fields (learner.rl.config.PolicySetup: task, obs_kind,
-    encoder, init_std, asymmetric_critic, predict_state) go to every node that needs them; `learner` and
+    encoder, init_std, asymmetric_critic, predict_state, pooling) go to every node that needs them; `learner` and
     `parameters` are checked against the nodes' parameters (nodes.parameters) when the file is loaded."""
 
     name: str = ""
@@ -102,6 +102,19 @@ class RunConfig(PolicySetup):
             raise ValueError(f"domain_id must be -1 (random) or 0-101, got {self.domain_id}")
         if self.num_sim_nodes < 0 or self.envs_per_sim_node < 1:
             raise ValueError("num_sim_nodes must be >= 0 and envs_per_sim_node >= 1")
+        # What the policy sees is set once, for every node: a learner whose pooling differs from the one the
+        # encoder node was started for would get chunks of the other shape and train on none of them.
+        policy_fields = {f.name for f in dataclasses.fields(PolicySetup)} & set(self.learner)
+        if policy_fields:
+            raise ValueError(
+                f"run config [learner] sets {sorted(policy_fields)}: set them at the top level, for every node"
+            )
+        output = self.parameters.get("encoder", {}).get("output")
+        if output is not None and output != ("tokens" if self.pooling in TOKEN_POOLINGS else "embeddings"):
+            raise ValueError(
+                f"run config [parameters.encoder] output {output!r} does not suit pooling {self.pooling!r}; "
+                "leave it out: the run sets it from the pooling"
+            )
 
 
 def load_run_config(path: Path) -> RunConfig:
@@ -159,6 +172,7 @@ def run_processes(config: RunConfig) -> dict[str, list[str]]:
     extra = config.parameters
     if config.graph:
         pixels = config.obs_kind == "pixels"
+        tokens = config.pooling in TOKEN_POOLINGS
         namespaces = [sim_namespace(k) for k in range(config.num_sim_nodes)]
         for k, namespace in enumerate(namespaces):
             processes[f"sim{k}"] = _node(
@@ -191,7 +205,12 @@ def run_processes(config: RunConfig) -> dict[str, list[str]]:
                 "encoder_node",
                 "encoder",
                 "",
-                {"encoder": config.encoder, "sim_namespaces": namespaces, **extra.get("encoder", {})},
+                {
+                    "encoder": config.encoder,
+                    "sim_namespaces": namespaces,
+                    "output": "tokens" if tokens else "embeddings",
+                    **extra.get("encoder", {}),
+                },
             )
         processes["learner"] = _node(
             "learner_node",
@@ -204,6 +223,7 @@ def run_processes(config: RunConfig) -> dict[str, list[str]]:
                 "init_std": config.init_std,
                 "asymmetric_critic": config.asymmetric_critic,
                 "predict_state": config.predict_state,
+                "pooling": config.pooling,
                 "image_size": config.image_size,
                 "seed": config.seed,
                 **config.learner,
@@ -213,20 +233,25 @@ def run_processes(config: RunConfig) -> dict[str, list[str]]:
             # Typed topics are subscribed before discovery, so their first messages are kept; the recorder
             # finds the rest (weights, diagnostics, anything a user adds) by graph polling.
             ours = "precontrol_interfaces/msg/"
-            topics = [f"{METRICS}:{ours}TrainingMetrics", f"{ROLLOUTS}:{ours}RolloutChunk"]
+            topics = [f"{METRICS}:{ours}TrainingMetrics"]
+            # A token run's chunks and tokens hold L x D numbers per env step (64 x 192 for the default
+            # encoder): 4 and 2 times the bytes of the images. Both follow from the recorded images, env steps and
+            # weights (replay re-encodes them), so such a run records them only when asked to (`exclude`).
+            unrecorded = [ROLLOUTS] if tokens else []
+            if not tokens:
+                topics.append(f"{ROLLOUTS}:{ours}RolloutChunk")
             for namespace in namespaces:
                 topics += [f"{namespace}/{ENV_STEP}:{ours}EnvStep", f"{namespace}/{ACTIONS}:{ours}ActionBatch"]
                 if pixels:
-                    topics += [
-                        f"{namespace}/{IMAGES}:{ours}ImageBatch",
-                        f"{namespace}/{EMBEDDINGS}:{ours}EmbeddingBatch",
-                    ]
-            processes["recorder"] = _node(
-                "recorder_node",
-                "recorder",
-                "",
-                {"output_dir": "{run_dir}/bag", "all_topics": True, "topics": topics, **extra.get("recorder", {})},
-            )
+                    topics.append(f"{namespace}/{IMAGES}:{ours}ImageBatch")
+                    if tokens:
+                        unrecorded.append(f"{namespace}/{TOKENS}")
+                    else:
+                        topics.append(f"{namespace}/{EMBEDDINGS}:{ours}EmbeddingBatch")
+            recorder = {"output_dir": "{run_dir}/bag", "all_topics": True, "topics": topics}
+            if unrecorded:
+                recorder["exclude"] = unrecorded
+            processes["recorder"] = _node("recorder_node", "recorder", "", {**recorder, **extra.get("recorder", {})})
     for name, argv in config.processes.items():
         processes[name] = [sys.executable if arg == "{python}" else arg for arg in argv]
     return processes

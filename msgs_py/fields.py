@@ -16,6 +16,17 @@ def float32_field(values: np.ndarray) -> array.array:
     return array.array("f", np.ascontiguousarray(values, dtype=np.float32).tobytes())
 
 
+def float16_field(values: np.ndarray) -> array.array:
+    """Any-shape float array -> array.array('H') of IEEE half-precision bit patterns for a uint16[] field
+    (flattened row-major; ROS has no float16 type); ValueError for a value half precision cannot hold."""
+    with np.errstate(over="ignore"):  # counted below
+        half = np.ascontiguousarray(values, dtype=np.float16)
+    overflow = np.isinf(half) & np.isfinite(np.asarray(values))
+    if overflow.any():
+        raise ValueError(f"{int(overflow.sum())} values beyond half precision's +-65504")
+    return array.array("H", half.tobytes())
+
+
 def uint32_field(values: np.ndarray) -> array.array:
     """Any-shape integer array -> array.array('I') for a uint32[] field (flattened row-major)."""
     return array.array("I", np.ascontiguousarray(values, dtype=np.uint32).tobytes())
@@ -41,12 +52,18 @@ def read_array(field, dtype, shape: tuple[int, ...], what: str, bounded: bool = 
     if flat.size != expected:
         raise ValueError(f"{what}: {flat.size} values, expected {expected} for shape {shape}")
     if bounded:
-        outside = ~(np.abs(flat) <= MAX_MAGNITUDE)  # NaN compares false
-        if outside.any():
-            raise ValueError(
-                f"{what}: {int(outside.sum())} non-finite or out-of-bounds values (beyond +-{MAX_MAGNITUDE:g})"
-            )
+        check_bounded(flat, what)
     return flat.reshape(shape)
+
+
+def check_bounded(values: np.ndarray, what: str) -> None:
+    """ValueError naming `what` when a value of a float32 or float64 array is NaN, infinite or beyond
+    +-MAX_MAGNITUDE (half precision cannot hold the bound: convert first)."""
+    outside = ~(np.abs(values) <= MAX_MAGNITUDE)  # NaN compares false
+    if outside.any():
+        raise ValueError(
+            f"{what}: {int(outside.sum())} non-finite or out-of-bounds values (beyond +-{MAX_MAGNITUDE:g})"
+        )
 
 
 def check_dim(what: str, got: int, expected: int | None) -> None:

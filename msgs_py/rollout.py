@@ -1,7 +1,8 @@
 """numpy <-> RolloutChunk: what an actor collected for the learner, T steps x N envs.
 
 The observation dict (by key, as learner/rl/actor_critic.py names them) travels as one float32 block whose
-columns are split by obs_keys / obs_dims.
+columns are split by obs_keys / obs_dims; an observation of several dimensions per sample (patch tokens, (L, D))
+travels flattened, obs_dims holding L x D, and the receiver that knows its shape gets it back shaped.
 """
 
 import numpy as np
@@ -15,15 +16,20 @@ PER_STEP_FIELDS = ("log_probs", "values", "rewards", "dones", "timeouts")
 EPISODE_FIELDS = ("episode_returns", "episode_lengths", "episode_successes")
 
 
+def width(obs: np.ndarray) -> int:
+    """The columns one observation (T, N, *shape) takes in the message: the product of its shape."""
+    return int(np.prod(obs.shape[2:]))
+
+
 def rollout_msg(rollout: Rollout, header: Header | None = None) -> RolloutChunk:
     num_steps, num_envs, action_dim = rollout.actions.shape
     keys = list(rollout.obs)
     if list(rollout.last_obs) != keys:
         raise ValueError(f"rollout last_obs keys {list(rollout.last_obs)} differ from obs keys {keys}")
     for key in keys:
-        if rollout.obs[key].shape[:2] != (num_steps, num_envs) or rollout.obs[key].ndim != 3:
+        if rollout.obs[key].shape[:2] != (num_steps, num_envs) or rollout.obs[key].ndim < 3:
             raise ValueError(
-                f"rollout obs[{key!r}] has shape {rollout.obs[key].shape}, expected ({num_steps}, {num_envs}, dim)"
+                f"rollout obs[{key!r}] has shape {rollout.obs[key].shape}, expected ({num_steps}, {num_envs}, ...)"
             )
         if rollout.last_obs[key].shape != rollout.obs[key].shape[1:]:
             raise ValueError(
@@ -48,34 +54,48 @@ def rollout_msg(rollout: Rollout, header: Header | None = None) -> RolloutChunk:
         num_envs=num_envs,
         action_dim=action_dim,
         obs_keys=keys,
-        obs_dims=[int(rollout.obs[key].shape[2]) for key in keys],
+        obs_dims=[width(rollout.obs[key]) for key in keys],
     )
     if header is not None:
         msg.header = header
-    msg.obs = float32_field(np.concatenate([rollout.obs[key] for key in keys], axis=2))
-    msg.last_obs = float32_field(np.concatenate([rollout.last_obs[key] for key in keys], axis=1))
+    flat = [rollout.obs[key].reshape(num_steps, num_envs, width(rollout.obs[key])) for key in keys]
+    msg.obs = float32_field(np.concatenate(flat, axis=2))
+    last = [rollout.last_obs[key].reshape(num_envs, width(rollout.obs[key])) for key in keys]
+    msg.last_obs = float32_field(np.concatenate(last, axis=1))
     for name in ("actions", "last_values", *PER_STEP_FIELDS, *EPISODE_FIELDS):
         setattr(msg, name, float32_field(getattr(rollout, name)))
     return msg
 
 
-def _split_columns(block: np.ndarray, keys: list[str], dims: list[int]) -> dict[str, np.ndarray]:
+def _split_columns(
+    block: np.ndarray, keys: list[str], dims: list[int], shapes: dict[str, tuple[int, ...]] | None
+) -> dict[str, np.ndarray]:
+    """block (..., sum(dims)) -> by key (..., *shape), shape = shapes[key] or (dim,)."""
     bounds = np.cumsum([0, *dims])
-    return {key: block[..., bounds[i] : bounds[i + 1]] for i, key in enumerate(keys)}
+    lead = block.shape[:-1]
+    return {
+        key: block[..., bounds[i] : bounds[i + 1]].reshape(*lead, *(shapes[key] if shapes else (dims[i],)))
+        for i, key in enumerate(keys)
+    }
 
 
-def read_rollout(msg: RolloutChunk, obs_dims: dict[str, int] | None = None, action_dim: int | None = None) -> Rollout:
+def read_rollout(
+    msg: RolloutChunk, obs_shapes: dict[str, tuple[int, ...]] | None = None, action_dim: int | None = None
+) -> Rollout:
     """RolloutChunk -> Rollout (read-only views); ValueError naming the field when a size does not fit, a value is
-    not finite or out of bounds (fields.MAX_MAGNITUDE), the chunk is empty, or its observation keys and widths or
-    its action size differ from the ones given (the learner's policy: None accepts any)."""
+    not finite or out of bounds (fields.MAX_MAGNITUDE), the chunk is empty, or its observation keys and sizes or
+    its action size differ from the ones given (the learner's policy: ActorCriticSpec.obs_shapes, each key's
+    per-sample shape, which the observations come back in; None accepts any, each (T, N, dim))."""
     t, n = msg.num_steps, msg.num_envs
     if t == 0 or n == 0:
         raise ValueError(f"RolloutChunk has {t} steps of {n} envs")
     keys, dims = list(msg.obs_keys), [int(d) for d in msg.obs_dims]
     if len(keys) != len(dims):
         raise ValueError(f"RolloutChunk has {len(keys)} obs_keys but {len(dims)} obs_dims")
-    if obs_dims is not None and dict(zip(keys, dims, strict=True)) != obs_dims:
-        raise ValueError(f"RolloutChunk observations {dict(zip(keys, dims, strict=True))}, expected {obs_dims}")
+    if obs_shapes is not None:
+        expected = {key: int(np.prod(shape)) for key, shape in obs_shapes.items()}
+        if dict(zip(keys, dims, strict=True)) != expected:
+            raise ValueError(f"RolloutChunk observations {dict(zip(keys, dims, strict=True))}, expected {expected}")
     check_dim("RolloutChunk action_dim", msg.action_dim, action_dim)
     width = sum(dims)
     episode_count = len(msg.episode_returns)
@@ -87,10 +107,10 @@ def read_rollout(msg: RolloutChunk, obs_dims: dict[str, int] | None = None, acti
         actor_id=msg.actor_id,
         policy_version=msg.policy_version,
         first_sequence=msg.first_sequence,
-        obs=_split_columns(read("obs", (t, n, width)), keys, dims),
+        obs=_split_columns(read("obs", (t, n, width)), keys, dims, obs_shapes),
         actions=read("actions", (t, n, msg.action_dim)),
         **{name: read(name, (t, n)) for name in PER_STEP_FIELDS},
-        last_obs=_split_columns(read("last_obs", (n, width)), keys, dims),
+        last_obs=_split_columns(read("last_obs", (n, width)), keys, dims, obs_shapes),
         last_values=read("last_values", (n,)),
         **{name: read(name, (episode_count,)) for name in EPISODE_FIELDS},
     )

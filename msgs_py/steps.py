@@ -1,15 +1,24 @@
 """numpy <-> the per-step messages between sim, encoder and actor: EnvStep, ImageBatch, EmbeddingBatch,
-Embedding, ActionBatch. Senders build messages from batched arrays (N = envs of one sim node); receivers
+Embedding, TokenBatch, ActionBatch. Senders build messages from batched arrays (N = envs of one sim node); receivers
 get read-only views shaped back, or a ValueError saying which field does not fit.
 """
 
 from dataclasses import dataclass
 
 import numpy as np
-from precontrol_interfaces.msg import ActionBatch, Embedding, EmbeddingBatch, EnvStep, ImageBatch
+from precontrol_interfaces.msg import ActionBatch, Embedding, EmbeddingBatch, EnvStep, ImageBatch, TokenBatch
 from std_msgs.msg import Header
 
-from msgs_py.fields import bool_field, check_dim, float32_field, read_array, read_bools, uint32_field
+from msgs_py.fields import (
+    bool_field,
+    check_bounded,
+    check_dim,
+    float16_field,
+    float32_field,
+    read_array,
+    read_bools,
+    uint32_field,
+)
 from msgs_py.image import numpy_to_image
 from msgs_py.image_codec import image_to_rgb
 
@@ -150,6 +159,33 @@ def embedding_msg(
 def read_embedding(msg: Embedding) -> np.ndarray:
     """Embedding -> (D,) float32 view."""
     return np.frombuffer(msg.data, dtype=np.float32)
+
+
+def token_batch_msg(sequence: int, tokens: np.ndarray, encoder: str, header: Header | None = None) -> TokenBatch:
+    """patch tokens (N, L, D) -> TokenBatch in half precision; ValueError for another shape, or a token that half
+    precision cannot hold (beyond +-65504: it would arrive as infinity)."""
+    if tokens.ndim != 3:
+        raise ValueError(f"token batch needs shape (N, L, D), got {tokens.shape}")
+    n, length, dim = tokens.shape
+    msg = TokenBatch(sequence=sequence, encoder=encoder, num_envs=n, num_tokens=length, dim=dim)
+    if header is not None:
+        msg.header = header
+    msg.data = float16_field(tokens)
+    return msg
+
+
+def read_token_batch(
+    msg: TokenBatch, num_envs: int | None = None, num_tokens: int | None = None, dim: int | None = None
+) -> np.ndarray:
+    """TokenBatch -> (N, L, D) float32 (a copy); ValueError when a size does not fit, a value is not finite or out
+    of bounds, or N, L or D differs from the one given (None: any)."""
+    check_dim("TokenBatch num_envs", msg.num_envs, num_envs)
+    check_dim("TokenBatch num_tokens", msg.num_tokens, num_tokens)
+    check_dim("TokenBatch dim", msg.dim, dim)
+    shape = (msg.num_envs, msg.num_tokens, msg.dim)
+    tokens = read_array(msg.data, np.float16, shape, "TokenBatch data").astype(np.float32)
+    check_bounded(tokens, "TokenBatch data")
+    return tokens
 
 
 def action_batch_msg(

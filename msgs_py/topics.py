@@ -11,6 +11,7 @@ The QoS each kind of topic uses is in nodes/graph.py.
 ENV_STEP = "env_step"  # precontrol_interfaces/EnvStep, sim -> actor
 IMAGES = "images"  # precontrol_interfaces/ImageBatch, sim -> encoder
 EMBEDDINGS = "embeddings"  # precontrol_interfaces/EmbeddingBatch, encoder -> actor
+TOKENS = "tokens"  # precontrol_interfaces/TokenBatch, encoder -> actor, for policies that pool the tokens
 ACTIONS = "actions"  # precontrol_interfaces/ActionBatch, actor -> sim
 
 # Absolute: one of each per run.

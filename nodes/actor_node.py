@@ -2,13 +2,14 @@
 
     python -m nodes.actor_node --ros-args -r __node:=actor -r __ns:=/sim0 -p actor_id:=actor0 -p obs_kind:=oracle
 
-For each EnvStep s of its sim node (and, for pixels, the EmbeddingBatch of the same step: same sequence and
-stamp) it samples actions from the policy and answers with ActionBatch s (`steps_answered`). Pairing is
-exact: a frame of another step is never used (an embedding older than the step, or one replaced by another
-of the same step, is `stale_frames`; an EnvStep the actor has already answered is `duplicate_steps` and gets
+For each EnvStep s of its sim node (and, for pixels, the frame of the same step: same sequence and stamp, an
+EmbeddingBatch, or a TokenBatch for a policy that pools the patch tokens itself) it samples actions from the
+policy and answers with ActionBatch s (`steps_answered`). Pairing is exact: a frame of another step is never used
+(a frame older than the step, or one replaced by another of the same step, is `stale_frames`; a frame of the kind
+the policy does not read is malformed; an EnvStep the actor has already answered is `duplicate_steps` and gets
 the same actions again, one it holds already is `duplicate_steps` too, one older than a step it answered is
 `stale_steps`; a step that does not follow the previous one, e.g. after a sim restart, discards the chunk in
-progress: `chunks_discarded`). Steps wait for their embeddings and are answered in order; one whose frame
+progress: `chunks_discarded`). Steps wait for their frames and are answered in order; one whose frame
 never comes (a later frame came first, or more than MAX_PENDING_STEPS wait) is `unanswered_steps`. The gauges
 steps_waiting, frames_waiting and weights_waiting count what is held meanwhile: each message received is in one
 counter or gauge.
@@ -27,13 +28,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from precontrol_interfaces.msg import ActionBatch, EmbeddingBatch, EnvStep, PolicyWeights, RolloutChunk
+from precontrol_interfaces.msg import ActionBatch, EmbeddingBatch, EnvStep, PolicyWeights, RolloutChunk, TokenBatch
 
 from learner.rl.actor_critic import ActorCritic, ActorCriticSpec
 from learner.rl.chunk import ChunkAssembler
+from learner.rl.config import TOKEN_POOLINGS
 from msgs_py.rollout import rollout_msg
-from msgs_py.steps import EnvStepArrays, action_batch_msg, read_embedding_batch, read_env_step
-from msgs_py.topics import ACTIONS, EMBEDDINGS, ENV_STEP, POLICY_WEIGHTS, ROLLOUTS
+from msgs_py.steps import EnvStepArrays, action_batch_msg, read_embedding_batch, read_env_step, read_token_batch
+from msgs_py.topics import ACTIONS, EMBEDDINGS, ENV_STEP, POLICY_WEIGHTS, ROLLOUTS, TOKENS
 from msgs_py.weights import VerifiedWeights, WeightsRejected, verify_weights
 from msgs_py.weights_key import load_weights_key
 from nodes.base import PrecontrolNode, run_node
@@ -42,15 +44,19 @@ from nodes.graph import ROLLOUT_QOS, STEP_QOS, WEIGHTS_QOS
 from nodes.parameters import ActorNodeConfig
 from sim.env import CONTROL_DT
 
-MAX_PENDING_EMBEDDINGS = 8
-"""Embeddings that arrived before their EnvStep, kept until it comes (lock step: at most one or two)."""
+MAX_PENDING_FRAMES = 8
+"""Frames (embeddings or tokens) that arrived before their EnvStep, kept until it comes (lock step: at most one or
+two)."""
 MAX_PENDING_STEPS = 8
-"""EnvSteps waiting for their embedding, answered in order. A lock-step sim has one at a time; a replayed
+"""EnvSteps waiting for their frame, answered in order. A lock-step sim has one at a time; a replayed
 bag does not wait for the actor, so a slow frame lets the next steps arrive before it."""
 
 
 StepKey = tuple[int, int]
 """(incarnation, sequence): which sim node run and which of its steps."""
+Frame = tuple[str, np.ndarray]
+"""A step's image as the policy observation key it fills and its value: ("embedding", (N, D)) or ("tokens",
+(N, L, D))."""
 
 
 @dataclass
@@ -91,15 +97,16 @@ class ActorNode(PrecontrolNode[ActorNodeConfig]):
         self.chunks_this_version = 0
         self.chunk: ChunkAssembler | None = None  # sized on the first step the policy acts on
         self.steps: dict[StepKey, EnvStepArrays] = {}  # EnvSteps waiting to be acted on, oldest first
-        self.embeddings: dict[StepKey, np.ndarray] = {}  # (N, D) embeddings waiting for their EnvStep
+        self.frames: dict[StepKey, Frame] = {}  # frames waiting for their EnvStep
         self.last_key: StepKey | None = None  # the step last acted on
         self.last_actions: ActionBatch | None = None
         self.action_pub = self.create_publisher(ActionBatch, ACTIONS, STEP_QOS)
         self.rollout_pub = self.create_publisher(RolloutChunk, ROLLOUTS, ROLLOUT_QOS)
         self.subscribe(PolicyWeights, POLICY_WEIGHTS, self.on_weights, WEIGHTS_QOS, parse=self.read_weights)
         self.subscribe(EnvStep, ENV_STEP, self.on_env_step, STEP_QOS, parse=self.read_step)
-        if c.obs_kind == "pixels":
-            self.subscribe(EmbeddingBatch, EMBEDDINGS, self.on_embeddings, STEP_QOS, parse=self.read_embeddings)
+        if c.obs_kind == "pixels":  # the encoder node publishes one of the two (its output parameter)
+            self.subscribe(EmbeddingBatch, EMBEDDINGS, self.on_frame, STEP_QOS, parse=self.read_embeddings)
+            self.subscribe(TokenBatch, TOKENS, self.on_frame, STEP_QOS, parse=self.read_tokens)
         self.create_timer(c.diagnostics_period_s, self.publish_diagnostics)
         self.get_logger().info(f"{c.actor_id}: {c.obs_kind}, horizon {c.horizon}; waiting for policy weights")
 
@@ -159,15 +166,16 @@ class ActorNode(PrecontrolNode[ActorNodeConfig]):
         self.diagnostics.sample("weights_apply_latency_s", (time.time_ns() - pending.published_ns) / 1e9)
 
     # --- steps -------------------------------------------------------------------------------------------
-    def expected_dims(self) -> dict[str, int]:
-        """The observation widths the policy held takes ({} before the first weights)."""
-        return {name: shape[0] for name, shape in self.policy.spec.obs_shapes.items()} if self.policy else {}
+    def expected_shapes(self) -> dict[str, tuple[int, ...]]:
+        """The per-sample observation shapes the policy held takes ({} before the first weights)."""
+        return self.policy.spec.obs_shapes if self.policy else {}
 
     def read_step(self, msg: EnvStep) -> tuple[StepKey, EnvStepArrays]:
         """-> (its key, its arrays); ValueError for sizes that do not fit, non-finite values, or proprio / state
         widths other than the policy's."""
-        dims = self.expected_dims()
-        arrays = read_env_step(msg, proprio_dim=dims.get("proprio"), state_dim=dims.get("state"))
+        shapes = self.expected_shapes()
+        proprio, state = shapes.get("proprio"), shapes.get("state")
+        arrays = read_env_step(msg, proprio_dim=proprio[0] if proprio else None, state_dim=state[0] if state else None)
         return (incarnation(msg.sequence, msg.header), msg.sequence), arrays
 
     def on_env_step(self, step: tuple[StepKey, EnvStepArrays]) -> None:
@@ -195,49 +203,72 @@ class ActorNode(PrecontrolNode[ActorNodeConfig]):
         del self.steps[key]
         self.diagnostics.count("unanswered_steps")
 
-    def read_embeddings(self, msg: EmbeddingBatch) -> tuple[StepKey, np.ndarray]:
-        """-> (the key of their step, (N, D) embeddings); ValueError for another encoder than the policy's, sizes
-        that do not fit, non-finite values, or a width other than the policy's."""
+    def check_frame(self, msg: EmbeddingBatch | TokenBatch, kind: str) -> None:
+        """ValueError for a frame from another encoder than the policy's, or of the kind the policy does not read
+        (tokens for a policy that reads the pooled embedding, or the other way round)."""
         encoder = self.policy_config.get("encoder")
         if encoder and msg.encoder != encoder:
             self.diagnostics.count("encoder_mismatches")
-            raise ValueError(f"embeddings from encoder {msg.encoder!r}, the policy was trained on {encoder!r}")
-        embeddings = np.array(read_embedding_batch(msg, dim=self.expected_dims().get("embedding")))
-        return (incarnation(msg.sequence, msg.header), msg.sequence), embeddings
+            raise ValueError(f"{kind} from encoder {msg.encoder!r}, the policy was trained on {encoder!r}")
+        if self.policy is not None and kind not in self.policy.spec.obs_shapes:
+            output = "tokens" if self.policy.spec.pooling in TOKEN_POOLINGS else "embeddings"
+            raise ValueError(
+                f"{kind} frames, but policy version {self.version} (pooling {self.policy.spec.pooling!r}) does not "
+                f"read {kind}: the encoder node must run with output:={output}"
+            )
 
-    def on_embeddings(self, received: tuple[StepKey, np.ndarray]) -> None:
-        key, embeddings = received
+    def read_embeddings(self, msg: EmbeddingBatch) -> tuple[StepKey, Frame]:
+        """-> (the key of their step, ("embedding", (N, D))); ValueError for another encoder or frame kind than the
+        policy's, sizes that do not fit, non-finite values, or a width other than the policy's."""
+        self.check_frame(msg, "embedding")
+        shape = self.expected_shapes().get("embedding")
+        embeddings = np.array(read_embedding_batch(msg, dim=shape[0] if shape else None))
+        return (incarnation(msg.sequence, msg.header), msg.sequence), ("embedding", embeddings)
+
+    def read_tokens(self, msg: TokenBatch) -> tuple[StepKey, Frame]:
+        """-> (the key of their step, ("tokens", (N, L, D))); ValueError as read_embeddings, and for a token count
+        or width other than the policy's."""
+        self.check_frame(msg, "tokens")
+        num_tokens, dim = self.expected_shapes().get("tokens", (None, None))
+        tokens = read_token_batch(msg, num_tokens=num_tokens, dim=dim)
+        return (incarnation(msg.sequence, msg.header), msg.sequence), ("tokens", tokens)
+
+    def on_frame(self, received: tuple[StepKey, Frame]) -> None:
+        key, frame = received
         if self.last_key is not None and key[0] == self.last_key[0] and key[1] <= self.last_key[1]:
             self.diagnostics.count("stale_frames")  # a frame of a step already acted on
             return
-        if key in self.embeddings:
+        if key in self.frames:
             self.diagnostics.count("stale_frames")  # the frame of this step that came first gives way
-        self.embeddings[key] = embeddings
-        while len(self.embeddings) > MAX_PENDING_EMBEDDINGS:
-            self.embeddings.pop(next(iter(self.embeddings)))
+        self.frames[key] = frame
+        while len(self.frames) > MAX_PENDING_FRAMES:
+            self.frames.pop(next(iter(self.frames)))
             self.diagnostics.count("stale_frames")
         self.try_act()
 
     def observation(self, key: StepKey) -> dict[str, np.ndarray] | None:
-        """The policy observation of the waiting step `key`, or None while its embedding has not arrived."""
+        """The policy observation of the waiting step `key`, or None while its frame has not arrived."""
         arrays = self.steps[key]
         if self.config.obs_kind == "oracle":
             if arrays.state.shape[1] == 0:
                 raise ValueError("EnvStep carries no oracle state (start the sim node with send_state:=true)")
             return {"state": arrays.state}
-        embedding = self.embeddings.get(key)
-        if embedding is None:
+        frame = self.frames.get(key)
+        if frame is None:
             return None
-        if embedding.shape[0] != arrays.num_envs:
-            raise ValueError(f"embeddings for {embedding.shape[0]} envs, EnvStep has {arrays.num_envs}")
+        kind, image = frame
+        if self.policy is not None and kind not in self.policy.spec.obs_shapes:  # it arrived before the weights
+            raise ValueError(f"a {kind} frame for step {key[1]}, policy version {self.version} does not read {kind}")
+        if image.shape[0] != arrays.num_envs:
+            raise ValueError(f"{kind} for {image.shape[0]} envs, EnvStep has {arrays.num_envs}")
         if self.policy is not None and "state" in self.policy.spec.obs_shapes:  # an asymmetric critic's input
             if arrays.state.shape[1] == 0:
                 raise ValueError("EnvStep carries no oracle state for the asymmetric critic (send_state:=true)")
-            return {"embedding": embedding, "proprio": arrays.proprio, "state": arrays.state}
-        return {"embedding": embedding, "proprio": arrays.proprio}
+            return {kind: image, "proprio": arrays.proprio, "state": arrays.state}
+        return {kind: image, "proprio": arrays.proprio}
 
     def try_act(self) -> None:
-        """Act on the waiting steps, oldest first, as far as their embeddings have arrived."""
+        """Act on the waiting steps, oldest first, as far as their frames have arrived."""
         while self.steps and self.policy is not None:
             key = next(iter(self.steps))
             try:
@@ -247,7 +278,7 @@ class ActorNode(PrecontrolNode[ActorNodeConfig]):
                 del self.steps[key]  # counted once, as malformed
                 continue
             if obs is None:
-                if not any(k in self.embeddings for k in self.steps if k != key):
+                if not any(k in self.frames for k in self.steps if k != key):
                     return
                 self.drop_step(key)  # a later step's frame came first (frames come in order): its own was lost
             elif not self.act(key, obs):
@@ -265,10 +296,10 @@ class ActorNode(PrecontrolNode[ActorNodeConfig]):
         if chunk.empty and 0 < self.config.chunks_per_version <= self.chunks_this_version:
             return False  # synchronous mode: the step waits for the policy the learner makes from this chunk
         del self.steps[key]
-        for old in [k for k in self.embeddings if k[0] != key[0] or k[1] <= key[1]]:
+        for old in [k for k in self.frames if k[0] != key[0] or k[1] <= key[1]]:
             if old != key:
                 self.diagnostics.count("stale_frames")
-            del self.embeddings[old]
+            del self.frames[old]
         tensors = {k: torch.as_tensor(np.asarray(v), dtype=torch.float32) for k, v in obs.items()}
         with torch.no_grad():
             actions, log_probs, values = policy.act(tensors, self.config.deterministic)
@@ -286,8 +317,9 @@ class ActorNode(PrecontrolNode[ActorNodeConfig]):
         """The chunk in progress, or a new one on the first step, after a new policy shape or sim size."""
         assert self.policy is not None  # a chunk holds what the policy acting sees and does
         if self.chunk is None or self.chunk.num_envs != num_envs:
-            obs_dims = {key: shape[0] for key, shape in self.policy.spec.obs_shapes.items()}
-            self.chunk = ChunkAssembler(self.config.horizon, num_envs, obs_dims, self.policy.spec.action_dim)
+            self.chunk = ChunkAssembler(
+                self.config.horizon, num_envs, self.policy.spec.obs_shapes, self.policy.spec.action_dim
+            )
         return self.chunk
 
     def record_outcome(self, key: StepKey, arrays: EnvStepArrays, obs: dict[str, np.ndarray]) -> ChunkAssembler:
@@ -337,7 +369,7 @@ class ActorNode(PrecontrolNode[ActorNodeConfig]):
     def set_waiting(self) -> None:
         """Gauges of the messages held for later, so that the counters and these account for every message."""
         self.diagnostics.set("steps_waiting", len(self.steps))
-        self.diagnostics.set("frames_waiting", len(self.embeddings))
+        self.diagnostics.set("frames_waiting", len(self.frames))
         self.diagnostics.set("weights_waiting", self.pending_weights is not None)
 
     def destroy_node(self):

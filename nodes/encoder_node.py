@@ -4,11 +4,12 @@
         -p "sim_namespaces:=['/sim0', '/sim1']"
 
 It subscribes to `<ns>/images` (ImageBatch) of every sim namespace and answers each with `<ns>/embeddings`
-(EmbeddingBatch: same header and sequence, the encoder's name). Dynamic batching: pending image batches are
-encoded together as soon as every sim node has one waiting (in lock step none can send more before it is
-answered) or max_batch images are waiting, and at the latest max_wait_s after the oldest arrived. Each batch
-received is answered (`embedding_batches`), replaced by a newer one of its sim node (`stale_batches`), or
-malformed (an empty batch, mixed or zero sizes, a bad encoding, step or data size).
+(EmbeddingBatch: same header and sequence, the encoder's name), or with output:=tokens `<ns>/tokens` (TokenBatch:
+the patch tokens in half precision, for policies that pool them themselves; the CLS token is not sent). Dynamic
+batching: pending image batches are encoded together as soon as every sim node has one waiting (in lock step none
+can send more before it is answered) or max_batch images are waiting, and at the latest max_wait_s after the oldest
+arrived. Each batch received is answered (`embedding_batches`), replaced by a newer one of its sim node
+(`stale_batches`), or malformed (an empty batch, mixed or zero sizes, a bad encoding, step or data size).
 """
 
 import functools
@@ -17,11 +18,11 @@ import time
 
 import numpy as np
 import torch
-from precontrol_interfaces.msg import EmbeddingBatch, ImageBatch
+from precontrol_interfaces.msg import EmbeddingBatch, ImageBatch, TokenBatch
 
 from learner.vision.encoder import load_encoder
-from msgs_py.steps import embedding_batch_msg, read_image_batch
-from msgs_py.topics import EMBEDDINGS, IMAGES
+from msgs_py.steps import embedding_batch_msg, read_image_batch, token_batch_msg
+from msgs_py.topics import EMBEDDINGS, IMAGES, TOKENS
 from nodes.base import PrecontrolNode, run_node
 from nodes.diagnostics import Diagnostics
 from nodes.graph import STEP_QOS
@@ -42,6 +43,8 @@ class EncoderNode(PrecontrolNode[EncoderNodeConfig]):
     def __init__(self):
         super().__init__("encoder", EncoderNodeConfig)
         c = self.config
+        if c.output not in ("embeddings", "tokens"):
+            raise ValueError(f"output must be 'embeddings' or 'tokens', got {c.output!r}")
         torch.set_num_threads(c.torch_threads)
         self.encoder = load_encoder(c.encoder, precision=c.precision, runtime=c.runtime)
         started = time.monotonic()
@@ -52,7 +55,10 @@ class EncoderNode(PrecontrolNode[EncoderNodeConfig]):
         self.pending: dict[str, tuple[ImageBatch, np.ndarray, float]] = {}  # namespace -> newest waiting batch
         self.publishers_ = {}
         for ns in namespaces:
-            self.publishers_[ns] = self.create_publisher(EmbeddingBatch, topic(ns, EMBEDDINGS), STEP_QOS)
+            if c.output == "tokens":
+                self.publishers_[ns] = self.create_publisher(TokenBatch, topic(ns, TOKENS), STEP_QOS)
+            else:
+                self.publishers_[ns] = self.create_publisher(EmbeddingBatch, topic(ns, EMBEDDINGS), STEP_QOS)
             self.subscribe(
                 ImageBatch, topic(ns, IMAGES), functools.partial(self.on_images, ns), STEP_QOS, parse=read_images
             )
@@ -62,7 +68,7 @@ class EncoderNode(PrecontrolNode[EncoderNodeConfig]):
         self.create_timer(c.max_wait_s / 2, self.check_wait)
         self.create_timer(c.diagnostics_period_s, self.publish_diagnostics)
         self.get_logger().info(
-            f"encoder {c.encoder!r} ({self.encoder.config}, {self.encoder.dtype}) serving "
+            f"encoder {c.encoder!r} ({self.encoder.config}, {self.encoder.dtype}, {c.output}) serving "
             f"{[topic(ns, IMAGES) for ns in namespaces]}"
         )
 
@@ -87,13 +93,11 @@ class EncoderNode(PrecontrolNode[EncoderNodeConfig]):
         for ns, (_, images, _) in pending.items():
             by_shape.setdefault(images.shape[1:], []).append(ns)
         for group in by_shape.values():
-            embeddings = self.encoder.encode(np.concatenate([pending[ns][1] for ns in group]))
+            embeddings = self.encode(np.concatenate([pending[ns][1] for ns in group]))
             offset = 0
             for ns in group:
                 msg, images, arrived = pending[ns]
-                out = embedding_batch_msg(
-                    msg.sequence, embeddings[offset : offset + len(images)], self.config.encoder, msg.header
-                )
+                out = self.message(msg, embeddings[offset : offset + len(images)])
                 offset += len(images)
                 self.publishers_[ns].publish(out)
                 self.diagnostics.count("embedding_batches")
@@ -103,6 +107,18 @@ class EncoderNode(PrecontrolNode[EncoderNodeConfig]):
             self.diagnostics.count("images_encoded", len(embeddings))
             self.diagnostics.count("batches")
         self.busy_s += time.monotonic() - started
+
+    def encode(self, images: np.ndarray) -> np.ndarray:
+        """(N, H, W, 3) uint8 -> (N, D) embeddings, or with output "tokens" the patch tokens (N, L, D)."""
+        if self.config.output == "tokens":
+            return self.encoder.encode_tokens(images)[:, 1:]
+        return self.encoder.encode(images)
+
+    def message(self, images: ImageBatch, encoded: np.ndarray) -> EmbeddingBatch | TokenBatch:
+        """The answer to `images`: what encode() made of them, with their header and sequence."""
+        if self.config.output == "tokens":
+            return token_batch_msg(images.sequence, encoded, self.config.encoder, images.header)
+        return embedding_batch_msg(images.sequence, encoded, self.config.encoder, images.header)
 
     def publish_diagnostics(self) -> None:
         elapsed = time.monotonic() - self.window_started

@@ -47,7 +47,7 @@ import torch
 from precontrol_interfaces.msg import PolicyWeights, RolloutChunk, TrainingMetrics
 
 from learner.metrics import MetricsLog, plot_learning_curve, progress_line, read_metrics
-from learner.rl.actor_critic import ActorCritic, ActorCriticSpec
+from learner.rl.actor_critic import ActorCritic, ActorCriticSpec, pixels_spec
 from learner.rl.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from learner.rl.chunk import Rollout
 from learner.rl.config import PPOConfig
@@ -179,7 +179,6 @@ class LearnerNode(PrecontrolNode[LearnerNodeConfig]):
         self.updating = False
         # A learner resumed from the final checkpoint (killed during the final evaluation) has only that left.
         self.done = self.budget_trained()
-        self.expected_obs = {name: shape[0] for name, shape in self.ppo.actor_critic.spec.obs_shapes.items()}
         self.weights_pub = self.create_publisher(PolicyWeights, POLICY_WEIGHTS, WEIGHTS_QOS)
         self.metrics_pub = self.create_publisher(TrainingMetrics, METRICS, METRICS_QOS)
         self.publish_weights()
@@ -200,11 +199,11 @@ class LearnerNode(PrecontrolNode[LearnerNodeConfig]):
         if c.obs_kind == "oracle":
             return ActorCriticSpec("oracle", layout.action_dim, state_dim=layout.state_dim, init_std=c.init_std)
         assert self.encoder is not None  # loaded for the pixel observations
-        return ActorCriticSpec(
-            "pixels",
+        return pixels_spec(
             layout.action_dim,
-            embed_dim=self.encoder.embed_dim,
-            proprio_dim=layout.proprio_dim,
+            layout.proprio_dim,
+            self.encoder,
+            c.pooling,
             init_std=c.init_std,
             critic_state_dim=layout.state_dim if c.asymmetric_critic else 0,
             state_decoder=c.predict_state,
@@ -230,7 +229,8 @@ class LearnerNode(PrecontrolNode[LearnerNodeConfig]):
         """A chunk the policy can train on; ValueError for sizes that do not fit, non-finite values, or
         observations and actions of another shape than the policy's."""
         self.diagnostics.count("chunks_received")
-        return read_rollout(msg, obs_dims=self.expected_obs, action_dim=self.ppo.actor_critic.spec.action_dim)
+        spec = self.ppo.actor_critic.spec
+        return read_rollout(msg, obs_shapes=spec.obs_shapes, action_dim=spec.action_dim)
 
     def on_rollout(self, rollout: Rollout) -> None:
         if self.done:
@@ -414,7 +414,7 @@ class LearnerNode(PrecontrolNode[LearnerNodeConfig]):
                 self.ppo.config.seed + EVAL_SEED_OFFSET,
                 c.eval_workers,
             ),
-            deterministic_policy(self.ppo.actor_critic.eval(), PolicyObservation(c.obs_kind, self.encoder)),
+            deterministic_policy(self.ppo.actor_critic.eval(), PolicyObservation(c.obs_kind, self.encoder, c.pooling)),
             c.eval_episodes,
             "learner",
         )

@@ -40,6 +40,10 @@ class EncoderNodeConfig:
     """"default" (the shipped MAE encoder), "random", or a checkpoint path (learner.vision.encoder.load_encoder)"""
     sim_namespaces: list[str] = field(default_factory=list)
     """sim namespaces to serve; [] = this node's own namespace (relative topics)"""
+    output: str = "embeddings"
+    """"embeddings" (EmbeddingBatch on <ns>/embeddings: the pooled embedding MVP's policy reads) or "tokens"
+    (TokenBatch on <ns>/tokens: the patch tokens in half precision, for a policy that pools them itself; always
+    the eager torch ViT)"""
     max_batch: int = 64
     """images that make a full batch"""
     max_wait_s: float = 0.005

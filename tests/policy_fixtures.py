@@ -11,7 +11,7 @@ import torch
 
 from learner.deployment.arming import load_arm_key, new_arm_key_file
 from learner.deployment.bundle import export_bundle
-from learner.rl.actor_critic import ActorCritic, ActorCriticSpec
+from learner.rl.actor_critic import ActorCritic, pixels_spec
 from learner.rl.checkpoint import save_checkpoint
 from learner.rl.ppo import PPO, PPOConfig
 from learner.rl.train import TrainConfig
@@ -26,15 +26,14 @@ def make_run(
     iteration: int = 3,
     encoder_source: str = "random",
     graph: bool = False,
+    pooling: str = "embedding",
 ) -> Path:
     """A run directory with one checkpoint (iter_<iteration>). action_bias (9,): added to the actor head's bias,
-    so the policy mean saturates there (a policy that pushes joints against their limits). encoder_source: as
-    TrainConfig.encoder. graph: the checkpoint's trainer state as the graph's learner node writes it."""
+    so the policy mean saturates there (a policy that pushes joints against their limits). encoder_source, pooling:
+    as TrainConfig's. graph: the checkpoint's trainer state as the graph's learner node writes it."""
     encoder = load_encoder(encoder_source, precision="fp32", device="cpu")
     torch.manual_seed(0)
-    actor_critic = ActorCritic(
-        ActorCriticSpec("pixels", len(FRANKA_JOINTS), embed_dim=encoder.embed_dim, proprio_dim=2 * len(FRANKA_JOINTS))
-    )
+    actor_critic = ActorCritic(pixels_spec(len(FRANKA_JOINTS), 2 * len(FRANKA_JOINTS), encoder, pooling))
     actor_critic.load_final_norm(encoder.final_norm_state())
     if action_bias is not None:
         with torch.no_grad():
@@ -43,6 +42,7 @@ def make_run(
         task="FrankaReach",
         obs_kind="pixels",
         encoder=encoder_source,
+        pooling=pooling,
         num_envs=4,
         horizon=8,
         total_steps=32 * iteration,

@@ -265,7 +265,7 @@ def test_policy_node_drives_the_standin_robot_with_a_bc_bundle(bc):
         )
         assert probe.status["reason"].startswith("not armed") and not probe.commands
         assert probe.status["encoder_runtime"] == "torch"  # the default runtime "fastest", for a BC bundle
-        assert "a BC policy pools every token, which only torch outputs" in log.read_text()
+        assert "a BC policy pools the tokens, which only torch outputs" in log.read_text()
         armed, why = probe.arm("/policy", key)
         assert armed, why
         assert probe.spin_until(lambda: probe.status.get("state") == "running", timeout=10), probe.status

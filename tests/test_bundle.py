@@ -156,6 +156,32 @@ def test_export_refuses_oracle_policies_and_non_empty_targets(bundle_dir, tmp_pa
         export_bundle(Path(bundle_dir.parent / "run"), bundle_dir)
 
 
+@pytest.mark.parametrize("pooling", ["map", "keypoints"])
+def test_a_token_pooling_policy_is_bundled_and_acts_like_its_checkpoint(tmp_path, pooling):
+    """A policy that pools the patch tokens itself (as the graph trains it with pooling "map") is bundled too: the
+    bundle reads the frame's patch tokens on torch, pools them with the policy's trained head, and acts as the
+    checkpoint does; an encoder runtime that outputs pooled embeddings only is refused."""
+    bundle_dir = export_bundle(make_run(tmp_path / "run", pooling=pooling), tmp_path / "bundle")
+    bundle = load_bundle(bundle_dir, precision="fp32", device="cpu")
+    assert bundle.meta["policy"]["actor_critic"]["pooling"] == pooling
+    assert "patch tokens" in bundle.meta["encoder"]["output"]
+    frame = np.random.default_rng(1).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    features = bundle.embed(frame)
+    assert features.shape == (128,)
+    q, qd = np.array([0.0, -0.79, 0.0, -2.1, 0.0, 2.09, -2.36, 0.035, 0.035]), np.zeros(9)
+    encoder = load_encoder("random", precision="fp32", device="cpu")
+    tokens = torch.from_numpy(encoder.encode_tokens(frame[None])[:, 1:])
+    proprio = torch.from_numpy(bundle.observation.proprio(q, qd)).float()[None]
+    policy = load_policy(bundle.meta["provenance"]["checkpoint"])
+    with torch.no_grad():
+        expected = policy.act_deterministic({"tokens": tokens, "proprio": proprio})[0].numpy()
+    np.testing.assert_allclose(bundle.act(features, q, qd), expected, atol=1e-6)
+    fastest = load_bundle(bundle_dir, precision="fp32", device="cpu", runtime="fastest")
+    assert fastest.encoder.runtime == "torch" and "pools the tokens" in fastest.runtime_note
+    with pytest.raises(BundleError, match="outputs pooled embeddings only"):
+        load_bundle(bundle_dir, precision="fp32", device="cpu", runtime="onnxruntime-int8")
+
+
 def test_export_from_a_graph_learner_checkpoint(tmp_path):
     bundle = load_bundle(
         export_bundle(make_run(tmp_path / "run", iteration=4, graph=True), tmp_path / "bundle"),

@@ -1,6 +1,7 @@
 """Fuzz: over a thousand malformed messages on every topic that a node of the training graph subscribes, sent to ONE
 running process of that node over real DDS: the sim node (ActionBatch), the encoder node (ImageBatch), the actor
-node (EnvStep, EmbeddingBatch, PolicyWeights) and the learner node (RolloutChunk).
+node (EnvStep, EmbeddingBatch, PolicyWeights; and EnvStep, TokenBatch for an actor whose policy pools the tokens)
+and the learner node (RolloutChunk).
 
 A seeded generator makes the cases, sent as serialised bytes: wrong sizes and dims, truncated and oversized arrays,
 NaN/Inf, empty batches, wrong and zero-size images, wrong encodings and steps, mixed image sizes, stale, duplicated,
@@ -32,6 +33,7 @@ from precontrol_interfaces.msg import (
     ImageBatch,
     PolicyWeights,
     RolloutChunk,
+    TokenBatch,
     TrainingMetrics,
 )
 from rclpy._rclpy_pybind11 import RCLError
@@ -43,10 +45,11 @@ from test_policy_node_fuzz import mutate
 
 from learner.rl.actor_critic import ActorCritic, ActorCriticSpec
 from learner.rl.chunk import Rollout
+from learner.rl.config import TOKEN_POOLINGS
 from msgs_py.fields import MAX_MAGNITUDE
 from msgs_py.metrics import read_metrics
 from msgs_py.rollout import rollout_msg
-from msgs_py.steps import EnvStepArrays, action_batch_msg, embedding_batch_msg, env_step_msg
+from msgs_py.steps import EnvStepArrays, action_batch_msg, embedding_batch_msg, env_step_msg, token_batch_msg
 from msgs_py.topics import METRICS, POLICY_WEIGHTS, ROLLOUTS
 from msgs_py.weights import _signature, pack_weights
 from nodes.graph import METRICS_QOS, ROLLOUT_QOS, STEP_QOS, WEIGHTS_QOS
@@ -69,6 +72,9 @@ PIXEL_SPEC = ActorCriticSpec(
     "pixels", LAYOUT.action_dim, embed_dim=EMBED_DIM, proprio_dim=LAYOUT.proprio_dim, hidden_sizes=(32, 32)
 )
 PIXEL_CONFIG = {"actor_critic": dataclasses.asdict(PIXEL_SPEC), "task": TASK, "encoder": ENCODER}
+MAP_SPEC = dataclasses.replace(PIXEL_SPEC, pooling="map", num_tokens=4)
+"""A policy that pools 4 patch tokens itself: its actor reads TokenBatch."""
+
 """The config the learner publishes with such weights."""
 NON_FINITE = (np.nan, np.inf, -np.inf)
 
@@ -450,11 +456,13 @@ def weights_msg(version: int, spec: ActorCriticSpec = PIXEL_SPEC, state_dict=Non
 
 
 class ActorCases:
-    """EnvStep, EmbeddingBatch and PolicyWeights cases for one actor (pixels). The test plays its sim node (stamps
-    from `epoch_ns`, one incarnation of it) and its encoder; `next` is the sequence of the next good step."""
+    """EnvStep, frame (EmbeddingBatch, or TokenBatch for a token-pooling `spec`) and PolicyWeights cases for one
+    actor (pixels). The test plays its sim node (stamps from `epoch_ns`, one incarnation of it) and its encoder;
+    `next` is the sequence of the next good step."""
 
-    def __init__(self, rng, steps: Topic, embeddings: Topic, weights: Topic):
-        self.rng, self.steps, self.embeddings, self.weights = rng, steps, embeddings, weights
+    def __init__(self, rng, steps: Topic, frames: Topic, weights: Topic, spec: ActorCriticSpec = PIXEL_SPEC):
+        self.rng, self.steps, self.frames, self.weights, self.spec = rng, steps, frames, weights, spec
+        self.tokens = spec.pooling in TOKEN_POOLINGS
         self.epoch_ns, self.next = time.time_ns(), 0
         self.version = 1
         """The weights version the actor holds."""
@@ -481,9 +489,20 @@ class ActorCases:
         )
         return stamped(msg, self.epoch_ns + round(sequence * CONTROL_DT * 1e9))
 
-    def embedding(self, sequence: int, num_envs: int = NUM_ENVS, dim: int = EMBED_DIM) -> EmbeddingBatch:
+    def frame(
+        self, sequence: int, num_envs: int = NUM_ENVS, dim: int = EMBED_DIM, num_tokens: int | None = None
+    ) -> EmbeddingBatch | TokenBatch:
+        stamp = self.epoch_ns + round(sequence * CONTROL_DT * 1e9)
+        if self.tokens:
+            shape = (num_envs, self.spec.num_tokens if num_tokens is None else num_tokens, dim)
+            tokens = self.rng.standard_normal(shape).astype(np.float32)
+            return stamped(token_batch_msg(sequence, tokens, ENCODER), stamp)
         data = self.rng.standard_normal((num_envs, dim)).astype(np.float32)
-        return stamped(embedding_batch_msg(sequence, data, ENCODER), self.epoch_ns + round(sequence * CONTROL_DT * 1e9))
+        return stamped(embedding_batch_msg(sequence, data, ENCODER), stamp)
+
+    def non_finite(self) -> float | int:
+        """A NaN or infinity as the frame's data field holds it (half-precision bit patterns for tokens)."""
+        return pick(self.rng, [0x7E00, 0x7C00, 0xFC00] if self.tokens else list(NON_FINITE))
 
     def pair(self, sequence: int | None = None) -> Case:
         """A good step and its frame: answered."""
@@ -491,14 +510,14 @@ class ActorCases:
         self.next = sequence + 1
         return [
             (self.steps, serialize_message(self.step(sequence))),
-            (self.embeddings, serialize_message(self.embedding(sequence))),
+            (self.frames, serialize_message(self.frame(sequence))),
         ]
 
     def case(self, target: Topic) -> Case:
         if target is self.steps:
             return self.step_case()
-        if target is self.embeddings:
-            return self.embedding_case()
+        if target is self.frames:
+            return self.frame_case()
         return [(self.weights, self.weights_case())]
 
     def step_case(self) -> Case:
@@ -525,7 +544,7 @@ class ActorCases:
             empty = self.step(s, num_envs=0)
             return [
                 (self.steps, serialize_message(empty)),
-                (self.embeddings, serialize_message(self.embedding(s, num_envs=0))),
+                (self.frames, serialize_message(self.frame(s, num_envs=0))),
             ]
         elif kind == 7:
             msg.num_envs = int(rng.integers(3, 2**32))
@@ -540,7 +559,7 @@ class ActorCases:
             return [
                 (self.steps, serialize_message(msg)),
                 (self.steps, serialize_message(msg)),
-                (self.embeddings, serialize_message(self.embedding(s))),
+                (self.frames, serialize_message(self.frame(s))),
             ]
         elif kind == 12:  # a future step, with its frame: answered (the chunk in progress is discarded)
             return self.pair(s + int(rng.integers(2, 10**6)))
@@ -553,43 +572,46 @@ class ActorCases:
             return [(self.steps, mutate(serialize_message(msg), rng))]
         return [(self.steps, serialize_message(msg))]
 
-    def embedding_case(self) -> Case:
+    def frame_case(self) -> Case:
         rng, s = self.rng, self.next
-        msg = self.embedding(s)
+        msg = self.frame(s)
         kind = rng.integers(13)
         step = (self.steps, serialize_message(self.step(s)))
         if kind == 0:
             msg.encoder = str(rng.choice(["", "default", "random ", "RANDOM", "/tmp/encoder.pt"]))
         elif kind == 1:
-            msg = self.embedding(s, dim=int(rng.choice([0, 1, EMBED_DIM - 1, EMBED_DIM + 1, 768])))
+            if self.tokens and rng.random() < 0.5:
+                msg = self.frame(s, num_tokens=int(rng.choice([0, 1, self.spec.num_tokens - 1, 64])))
+            else:
+                msg = self.frame(s, dim=int(rng.choice([0, 1, EMBED_DIM - 1, EMBED_DIM + 1, 768])))
         elif kind == 2:
             msg.data = msg.data[: int(rng.integers(0, len(msg.data)))]
         elif kind == 3:
-            msg.data.extend([0.25] * int(rng.integers(1, 40)))
+            msg.data.extend([0x3400 if self.tokens else 0.25] * int(rng.integers(1, 40)))
         elif kind == 4:
-            msg.data[int(rng.integers(len(msg.data)))] = float(rng.choice(NON_FINITE))
+            msg.data[int(rng.integers(len(msg.data)))] = self.non_finite()
         elif kind == 5:  # the frame of a step already answered
-            return [*self.pair(), (self.embeddings, serialize_message(self.embedding(int(rng.integers(0, s + 1)))))]
+            return [*self.pair(), (self.frames, serialize_message(self.frame(int(rng.integers(0, s + 1)))))]
         elif kind == 6:  # two frames of one step before the step: the later one is used
             self.next = s + 1
-            return [(self.embeddings, serialize_message(msg)), (self.embeddings, serialize_message(msg)), step]
+            return [(self.frames, serialize_message(msg)), (self.frames, serialize_message(msg)), step]
         elif kind == 7:  # a frame of a future step, alone: it waits, then goes stale
-            msg = self.embedding(s + int(rng.integers(1, 20)))
+            msg = self.frame(s + int(rng.integers(1, 20)))
         elif kind == 8:  # a frame for another number of envs than its step
             self.next = s + 1
-            msg = self.embedding(s, num_envs=int(rng.choice([0, 1, 3])))
-            return [step, (self.embeddings, serialize_message(msg))]
+            msg = self.frame(s, num_envs=int(rng.choice([0, 1, 3])))
+            return [step, (self.frames, serialize_message(msg))]
         elif kind == 9:
             msg.num_envs = int(rng.integers(3, 2**32))
         elif kind == 10:  # a frame of another sim incarnation, alone
             stamped(msg, int(rng.integers(0, 2**60)))
         elif kind == 11:
-            return [(self.embeddings, mutate(serialize_message(msg), rng))]
+            return [(self.frames, mutate(serialize_message(msg), rng))]
         else:  # its step, with a frame that holds a non-finite value: the step waits, then is unanswered
             self.next = s + 1
-            msg.data[0] = float(rng.choice(NON_FINITE))
-            return [step, (self.embeddings, serialize_message(msg))]
-        return [(self.embeddings, serialize_message(msg))]
+            msg.data[0] = self.non_finite()
+            return [step, (self.frames, serialize_message(msg))]
+        return [(self.frames, serialize_message(msg))]
 
     def weights_case(self) -> bytes:
         """Weights the actor must not take."""
@@ -657,33 +679,43 @@ def resign(msg: PolicyWeights) -> bytes:
     return _signature(KEY, msg.version, msg.format, msg.config, bytes(msg.payload))
 
 
-@pytest.mark.timeout(240)
-def test_actor_node_counts_every_malformed_step_frame_and_weights(tmp_path):
-    started = time.monotonic()
-    ns = "/fuzz_act"
-    process, log = start_node(
+def start_actor(tmp_path: Path, ns: str, actor_id: str):
+    """An actor node process for pixels in namespace `ns`, chunks of 4 steps -> (process, its log)."""
+    return start_node(
         "actor_node",
         tmp_path,
         "-r",
         f"__ns:={ns}",
-        *params(actor_id="fuzz_actor", obs_kind="pixels", horizon=4, diagnostics_period_s=DIAGNOSTICS_PERIOD_S),
+        *params(actor_id=actor_id, obs_kind="pixels", horizon=4, diagnostics_period_s=DIAGNOSTICS_PERIOD_S),
     )
+
+
+def step_topic(driver: Driver, ns: str) -> Topic:
+    """The actor's EnvStep topic, with the figures that account for every step it receives."""
+    return driver.topic(
+        EnvStep,
+        f"{ns}/env_step",
+        STEP_QOS,
+        (
+            malformed(f"{ns}/env_step"),
+            "counters/duplicate_steps",
+            "counters/stale_steps",
+            "counters/unanswered_steps",
+            "counters/steps_answered",
+            "gauges/steps_waiting",
+        ),
+    )
+
+
+@pytest.mark.timeout(240)
+def test_actor_node_counts_every_malformed_step_frame_and_weights(tmp_path):
+    started = time.monotonic()
+    ns = "/fuzz_act"
+    process, log = start_actor(tmp_path, ns, "fuzz_actor")
     with Driver("fuzz_actor") as driver:
         answers: list[ActionBatch] = []
         driver.node.create_subscription(ActionBatch, f"{ns}/actions", answers.append, STEP_QOS)
-        steps = driver.topic(
-            EnvStep,
-            f"{ns}/env_step",
-            STEP_QOS,
-            (
-                malformed(f"{ns}/env_step"),
-                "counters/duplicate_steps",
-                "counters/stale_steps",
-                "counters/unanswered_steps",
-                "counters/steps_answered",
-                "gauges/steps_waiting",
-            ),
-        )
+        steps = step_topic(driver, ns)
         embeddings = driver.topic(
             EmbeddingBatch,
             f"{ns}/embeddings",
@@ -740,6 +772,52 @@ def test_actor_node_counts_every_malformed_step_frame_and_weights(tmp_path):
         finally:
             stop_node(process, log)
     report("actor", driver.topics, started, figures)
+
+
+@pytest.mark.timeout(120)
+def test_token_pooling_actor_node_counts_every_malformed_step_and_token_frame(tmp_path):
+    """An actor holding a policy that pools patch tokens (MAP) reads TokenBatch frames: the same cases as the
+    embedding actor's frames, in half precision, plus token counts that do not fit; an EmbeddingBatch is then a
+    frame of the kind the policy does not read, counted as malformed."""
+    started = time.monotonic()
+    ns = "/fuzz_tok"
+    process, log = start_actor(tmp_path, ns, "fuzz_token_actor")
+    with Driver("fuzz_token_actor") as driver:
+        answers: list[ActionBatch] = []
+        driver.node.create_subscription(ActionBatch, f"{ns}/actions", answers.append, STEP_QOS)
+        steps = step_topic(driver, ns)
+        frame_accounts = ("counters/stale_frames", "counters/steps_answered", "gauges/frames_waiting")
+        tokens = driver.topic(TokenBatch, f"{ns}/tokens", STEP_QOS, (malformed(f"{ns}/tokens"), *frame_accounts))
+        # Every EmbeddingBatch is malformed to this actor; the frame figures are the tokens'.
+        embeddings = driver.topic(EmbeddingBatch, f"{ns}/embeddings", STEP_QOS, (malformed(f"{ns}/embeddings"),))
+        weights = driver.topic(
+            PolicyWeights, POLICY_WEIGHTS, WEIGHTS_QOS, (malformed(POLICY_WEIGHTS), "counters/weights_applied")
+        )
+        try:
+            driver.wait_ready(process, log)
+            cases = ActorCases(np.random.default_rng(SEED), steps, tokens, weights, spec=MAP_SPEC)
+            driver.send([(weights, serialize_message(weights_msg(cases.version, spec=MAP_SPEC)))])
+            driver.wait_accounted(process, log)
+            assert driver.figures["counters/weights_applied"] == 1
+            fuzz(driver, process, log, [steps, tokens], cases.case)
+            driver.send([(embeddings, serialize_message(embedding_batch_msg(cases.next, np.zeros((2, 16)), ENCODER)))])
+            driver.wait_accounted(process, log)
+            figures = dict(driver.figures)
+            assert figures[malformed(f"{ns}/embeddings")] == 1, figures
+            for name, least in (
+                (malformed(f"{ns}/env_step"), 0.4),
+                (malformed(f"{ns}/tokens"), 0.4),
+                ("counters/steps_answered", 0.4),
+                ("counters/stale_frames", 0.05),
+            ):
+                assert figures.get(name, 0) >= least * CASES_PER_TOPIC, (name, figures)
+            # Good input afterwards: a step and its tokens are answered.
+            driver.send(cases.pair())
+            driver.wait_accounted(process, log)
+            assert driver.spin_until(lambda: answers[-1].sequence == cases.next - 1, 5)
+        finally:
+            stop_node(process, log)
+    report("token actor", driver.topics, started, figures)
 
 
 # --- learner node: RolloutChunk -------------------------------------------------------------------------------------

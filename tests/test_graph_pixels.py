@@ -1,5 +1,6 @@
 """The pixel graph in real processes: two sim nodes render, one encoder node embeds both sim nodes' images
-(random frozen ViT), actors pair each EnvStep with the embedding of the same step, the learner trains."""
+(random frozen ViT), actors pair each EnvStep with the embedding of the same step, the learner trains. With a
+token pooling the encoder node sends the patch tokens instead, and the policy pools them itself."""
 
 import json
 
@@ -8,8 +9,12 @@ from ros_helpers import start_supervisor, wait_exit
 from test_graph import diagnostics, rows, small_graph
 
 
-@pytest.mark.parametrize("asymmetric_critic", [False, True], ids=["mvp-critic", "asymmetric-critic"])
-def test_pixel_graph_pairs_embeddings_and_trains(tmp_path, asymmetric_critic):
+@pytest.mark.parametrize(
+    ("asymmetric_critic", "pooling"),
+    [(False, "embedding"), (True, "map")],
+    ids=["mvp-critic-embedding", "asymmetric-critic-map-over-tokens"],
+)
+def test_pixel_graph_pairs_frames_and_trains(tmp_path, asymmetric_critic, pooling):
     run_dir = tmp_path / "run"
     config = small_graph(
         tmp_path,
@@ -20,6 +25,7 @@ def test_pixel_graph_pairs_embeddings_and_trains(tmp_path, asymmetric_critic):
         envs_per_sim_node=2,
         recorder=False,
         asymmetric_critic=asymmetric_critic,
+        pooling=pooling,
     )
     data = json.loads(config.read_text())
     data["learner"].update(samples_per_update=32, eval_episodes=0)  # one 8-step chunk of each actor
@@ -46,4 +52,7 @@ def test_pixel_graph_pairs_embeddings_and_trains(tmp_path, asymmetric_critic):
     # book it, and the learner's policy reads it (a chunk without it would be counted malformed).
     spec = json.loads(sorted((run_dir / "checkpoints").glob("iter_*.json"))[-1].read_text())["actor_critic"]
     assert spec["critic_state_dim"] == (27 if asymmetric_critic else 0)
+    # A map policy's observation is the 64 patch tokens (64 px images, 8 px patches) the encoder node sent in
+    # half precision, and its chunks carry them: a chunk or frame of another shape would be counted malformed.
+    assert (spec["pooling"], spec["num_tokens"]) == (pooling, 64 if pooling == "map" else 0)
     assert "dropped malformed message" not in output, output

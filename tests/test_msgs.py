@@ -27,6 +27,8 @@ from msgs_py.steps import (
     read_embedding_batch,
     read_env_step,
     read_image_batch,
+    read_token_batch,
+    token_batch_msg,
 )
 from msgs_py.weights import WeightsRejected, pack_weights, verify_weights
 from msgs_py.weights_key import (
@@ -56,6 +58,7 @@ def test_interfaces_import_without_sourcing():
                 "ImageBatch",
                 "PolicyWeights",
                 "RolloutChunk",
+                "TokenBatch",
                 "TrainingMetrics",
             ]
         )
@@ -251,6 +254,55 @@ def test_rollout_round_trip():
         rollout_msg(rollout)
 
 
+def test_token_batch_travels_in_half_precision():
+    """Patch tokens (N, L, D) go as IEEE half precision, half the bytes of float32, and come back as float32
+    within half precision's rounding; a token half precision cannot hold is refused when sending, and a
+    non-finite or out-of-bounds one, or another size, when reading."""
+    tokens = (3 * rng.standard_normal((3, 16, 24))).astype(np.float32)
+    msg = roundtrip(token_batch_msg(7, tokens, "mae-vit-t"))
+    assert (msg.sequence, msg.encoder, msg.num_envs, msg.num_tokens, msg.dim) == (7, "mae-vit-t", 3, 16, 24)
+    assert len(msg.data) == tokens.size  # one uint16 per value
+    back = read_token_batch(msg, num_envs=3, num_tokens=16, dim=24)
+    assert back.dtype == np.float32 and back.shape == tokens.shape
+    np.testing.assert_allclose(back, tokens, rtol=2**-11, atol=2**-24)
+    np.testing.assert_array_equal(back, tokens.astype(np.float16).astype(np.float32))
+    with pytest.raises(ValueError, match="TokenBatch num_tokens is 16, expected 64"):
+        read_token_batch(msg, num_tokens=64)
+    with pytest.raises(ValueError, match="TokenBatch dim is 24, expected 192"):
+        read_token_batch(msg, dim=192)
+    with pytest.raises(ValueError, match="needs shape"):
+        token_batch_msg(7, tokens[0], "mae-vit-t")
+    tokens[1, 2, 3] = 1e5
+    with pytest.raises(ValueError, match="1 values beyond half precision"):
+        token_batch_msg(7, tokens, "mae-vit-t")
+    for bad in (np.inf, np.nan):
+        half = np.zeros((1, 2, 2), np.float16)
+        half[0, 1, 0] = bad
+        poisoned = token_batch_msg(7, np.zeros((1, 2, 2), np.float32), "mae-vit-t")
+        poisoned.data = half.view(np.uint16).ravel().tolist()
+        with pytest.raises(ValueError, match="TokenBatch data: 1 non-finite"):
+            read_token_batch(roundtrip(poisoned))
+    poisoned.data = poisoned.data[:-1]
+    with pytest.raises(ValueError, match="TokenBatch data: 3 values, expected 4"):
+        read_token_batch(roundtrip(poisoned))
+
+
+def test_a_rollout_of_tokens_comes_back_in_the_policy_shape():
+    """Per-sample observations of several dimensions (patch tokens, (L, D)) travel flattened beside the vectors,
+    and the reader that knows the policy's shapes gets them back shaped; one that does not gets (T, N, L x D)."""
+    shapes = {"tokens": (16, 24), "proprio": (18,)}
+    rollout = random_rollout(rng, steps=4, envs=3, obs_dims=shapes, action_dim=9)
+    msg = roundtrip(rollout_msg(rollout))
+    assert list(msg.obs_dims) == [16 * 24, 18]
+    back = read_rollout(msg, obs_shapes=shapes, action_dim=9)
+    for key in shapes:
+        np.testing.assert_array_equal(back.obs[key], rollout.obs[key], err_msg=key)
+        np.testing.assert_array_equal(back.last_obs[key], rollout.last_obs[key], err_msg=key)
+    assert read_rollout(msg).obs["tokens"].shape == (4, 3, 16 * 24)
+    with pytest.raises(ValueError, match="observations"):
+        read_rollout(msg, obs_shapes={"tokens": (16, 12), "proprio": (18,)})
+
+
 def test_metrics_round_trip():
     values = {"losses/value": 0.5, "charts/fps": 1234.0}
     msg = roundtrip(metrics_msg("learner", 4096, 3, values))
@@ -338,12 +390,12 @@ def small_rollout(action_dim: int = 9) -> Rollout:
 def test_a_rollout_the_learner_cannot_train_on_is_refused_on_reading():
     """A chunk with the wrong action size, other observation widths, or a NaN anywhere passes the size checks of
     its own fields; the learner's expectations catch it before it reaches a batch."""
-    expected = {"obs_dims": {"state": 27}, "action_dim": 9}
+    expected = {"obs_shapes": {"state": (27,)}, "action_dim": 9}
     assert read_rollout(roundtrip(rollout_msg(small_rollout())), **expected).actions.shape == (3, 2, 9)
     with pytest.raises(ValueError, match="action_dim is 4, expected 9"):
         read_rollout(roundtrip(rollout_msg(small_rollout(action_dim=4))), **expected)
     with pytest.raises(ValueError, match="observations"):
-        read_rollout(roundtrip(rollout_msg(small_rollout())), obs_dims={"embedding": 192, "proprio": 18})
+        read_rollout(roundtrip(rollout_msg(small_rollout())), obs_shapes={"embedding": (192,), "proprio": (18,)})
     for name in ("rewards", "values", "actions", "last_values"):
         poisoned = small_rollout()
         getattr(poisoned, name).flat[1] = np.nan

@@ -1,6 +1,7 @@
 """Run configurations and node parameters: a misspelt key is refused, by the run config loader and by the nodes."""
 
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -56,6 +57,28 @@ def test_the_policy_init_std_reaches_the_learner_and_a_bad_one_is_refused():
     assert ros_parameters(run_processes(run_config_from_dict({"init_std": 0.3}))["learner"])["init_std"] == "0.3"
     with pytest.raises(ValueError, match="init_std"):
         run_config_from_dict({"init_std": 0.0})
+
+
+def test_a_token_pooling_run_publishes_tokens_and_records_what_it_cannot_remake():
+    """pooling "map" reaches the learner, makes the encoder node publish tokens, and leaves the tokens and the
+    rollouts (which hold them) out of the recording; a conflicting setting is refused at load."""
+    processes = run_processes(run_config_from_dict({"pooling": "map", "num_sim_nodes": 2}))
+    assert json.loads(ros_parameters(processes["learner"])["pooling"]) == "map"
+    assert json.loads(ros_parameters(processes["encoder"])["output"]) == "tokens"
+    recorder = ros_parameters(processes["recorder"])
+    assert json.loads(recorder["exclude"]) == ["/precontrol/rollouts", "/sim0/tokens", "/sim1/tokens"]
+    assert "/sim0/images:" in recorder["topics"] and "RolloutChunk" not in recorder["topics"]
+    embedding_run = run_processes(run_config_from_dict({}))
+    assert json.loads(ros_parameters(embedding_run["encoder"])["output"]) == "embeddings"
+    assert "exclude" not in ros_parameters(embedding_run["recorder"])
+    with pytest.raises(ValueError, match=r"\[learner\] sets \['pooling'\]: set them at the top level"):
+        run_config_from_dict({"learner": {"pooling": "map"}})
+    with pytest.raises(ValueError, match="output 'tokens' does not suit pooling 'embedding'"):
+        run_config_from_dict({"parameters": {"encoder": {"output": "tokens"}}})
+    with pytest.raises(ValueError, match="pooling must be one of"):
+        run_config_from_dict({"pooling": "cls"})
+    with pytest.raises(ValueError, match="pooling 'keypoints' needs obs_kind 'pixels'"):
+        run_config_from_dict({"pooling": "keypoints", "obs_kind": "oracle"})
 
 
 def test_the_shared_fields_have_one_default_everywhere():

@@ -1,5 +1,6 @@
 """The trainer end to end on real PyBullet FrankaReach, and its command line."""
 
+import copy
 import csv
 import json
 import math
@@ -10,7 +11,7 @@ import pytest
 import torch
 
 from learner.metrics import read_metrics
-from learner.rl.actor_critic import TOKEN_POOLINGS, ActorCritic, ActorCriticSpec
+from learner.rl.actor_critic import ActorCritic, ActorCriticSpec, pixels_spec
 from learner.rl.checkpoint import load_policy, save_checkpoint
 from learner.rl.config import PPOConfig
 from learner.rl.envs import EpisodeWindow, make_sim_env
@@ -173,13 +174,11 @@ def pixel_rollout(pooling: str = "embedding", asymmetric_critic: bool = False, *
     encoder = load_encoder("random")
     env = make_sim_env("FrankaReach", num_envs=2, image_size=encoder.image_size, seed=0, num_workers=1)
     try:
-        spec = ActorCriticSpec(
-            "pixels",
+        spec = pixels_spec(
             env.action_dim,
-            embed_dim=encoder.embed_dim,
-            proprio_dim=env.proprio_dim,
-            pooling=pooling,
-            num_tokens=encoder.config.num_patches if pooling in TOKEN_POOLINGS else 0,
+            env.proprio_dim,
+            encoder,
+            pooling,
             critic_state_dim=env.state_dim if asymmetric_critic else 0,
             **spec_fields,
         )
@@ -212,6 +211,17 @@ def test_map_pooling_rollout_stores_patch_tokens_and_trains_the_query():
     expected = torch.as_tensor(encoder.encode_tokens(first_obs.image)[:, 1:])  # the patch tokens, CLS left out
     torch.testing.assert_close(storage.obs["tokens"][0], expected)
     assert model.token_pooling is not None
+    # The graph sends the tokens in half precision (TokenBatch): the policy acts the same on them, to well within
+    # what an action's [-1, 1] range and a joint's speed limit could tell apart.
+    # (A fresh actor's head is scaled by 0.01; a gain of 1 makes actions of a trained policy's size.)
+    half = {**next_obs, "tokens": next_obs["tokens"].half().float()}
+    acting = copy.deepcopy(model)
+    torch.nn.init.orthogonal_(acting.actor[-1].weight, gain=1.0)
+    with torch.no_grad():
+        actions = acting.act_deterministic(next_obs)
+        assert actions.abs().max() > 0.05
+        torch.testing.assert_close(acting.act_deterministic(half), actions, rtol=0, atol=1e-3)
+        torch.testing.assert_close(acting.value(half), acting.value(next_obs), rtol=1e-3, atol=1e-3)
     query = model.token_pooling.query.detach().clone()
     batch = storage.batch(model.value(next_obs).detach(), PPOConfig())
     PPO(model, PPOConfig(num_minibatches=2)).update(batch)

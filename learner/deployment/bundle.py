@@ -4,7 +4,8 @@
     python -m learner.deployment.bundle export-bc --cell runs/pvm/cells/T/E/P/seed0.json --out bundles/bc
     python -m learner.deployment.bundle verify bundles/reach                          # check hashes, print a summary
 
-Two kinds of policy (bundle.json's policy.kind): "actor_critic", a PPO policy of learner.rl (its mean acts),
+Two kinds of policy (bundle.json's policy.kind): "actor_critic", a PPO policy of learner.rl (its mean acts; it
+reads the encoder's pooled embedding, or with a token pooling pools the patch tokens itself),
 and "bc", a behaviour-cloning policy of the pre-trained vision model benchmark (learner.benchmark.pvm), which
 pools the encoder's tokens itself (the frozen final norm, then CLS, mean or attentive pooling) and reads the
 joint positions where it was trained with proprioception. The node drives a robot with either the same way.
@@ -44,6 +45,7 @@ from learner.benchmark.bc import BCPolicy, PolicyShape
 from learner.benchmark.features import encoder_hash
 from learner.rl.actor_critic import ActorCritic, ActorCriticSpec
 from learner.rl.checkpoint import checkpoint_paths, latest_checkpoint, load_policy, run_settings
+from learner.rl.config import TOKEN_POOLINGS
 from learner.vision.encoder import FrozenEncoder
 from learner.vision.loading import PRETRAINED_DIR, config_from_dict, load_vit
 from learner.vision.preprocess import IMAGENET_MEAN, IMAGENET_STD, crop_resize_uint8
@@ -56,9 +58,10 @@ FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
 """Version 1: no policy.kind (always an actor-critic). Version 2: policy.kind, one of POLICY_KINDS."""
 POLICY_KINDS = ("actor_critic", "bc")
-BC_RUNTIMES = ("torch", "fastest")
-"""Encoder runtimes of a BC bundle: its policy pools every token, which only the torch runtime outputs (the ONNX
-graphs and torch-compile's end at the pooled embedding); "fastest" therefore means torch for it."""
+TOKEN_RUNTIMES = ("torch", "fastest")
+"""Encoder runtimes of a bundle whose policy pools the tokens itself (BC, and an actor-critic with a token pooling):
+only the torch runtime outputs tokens (the ONNX graphs and torch-compile's end at the pooled embedding);
+"fastest" therefore means torch for it."""
 MANIFEST = "manifest.json"
 META = "bundle.json"
 POLICY_WEIGHTS = "policy.safetensors"
@@ -181,11 +184,6 @@ def export_bundle(run_dir: str | Path, out_dir: str | Path, checkpoint: str | Pa
             f"{stem} is an {actor_critic.spec.obs_kind!r} policy: it needs simulator state that a "
             "robot does not have; only 'pixels' policies can be bundled"
         )
-    if actor_critic.spec.pooling != "embedding":
-        raise BundleError(
-            f"{stem} pools the encoder's tokens itself (pooling {actor_critic.spec.pooling!r}); the policy node "
-            "serves PPO policies that read the encoder's pooled embedding only"
-        )
     vit = load_vit(run.encoder)
     if vit.config.embed_dim != actor_critic.spec.embed_dim:
         raise BundleError(
@@ -213,7 +211,10 @@ def export_bundle(run_dir: str | Path, out_dir: str | Path, checkpoint: str | Pa
         "encoder": encoder_entry(
             vit,
             run.encoder,
-            POOLS[vit.config.pool] + " before the final norm (the policy holds its own trained copy of the norm)",
+            f"the L patch tokens (L, D) before the final norm (the policy holds its own trained copy of the norm, "
+            f"then pools them: {actor_critic.spec.pooling})"
+            if actor_critic.spec.pooling in TOKEN_POOLINGS
+            else POOLS[vit.config.pool] + " before the final norm (the policy holds its own trained copy of the norm)",
         ),
         # The one-process trainer counts iterations, the learner node updates: the same thing.
         "training": {
@@ -487,25 +488,39 @@ class NumpyActor:
 
 
 class ActorCriticHead:
-    """A PPO actor-critic's policy mean: it reads the encoder's pooled embedding (any runtime) and the scaled
-    proprio (ObservationLayout.proprio: positions and velocities)."""
+    """A PPO actor-critic's policy mean: it reads the encoder's pooled embedding (any runtime), or with a token
+    pooling the patch tokens (torch runtime), and the scaled proprio (ObservationLayout.proprio: positions and
+    velocities)."""
 
     kind = "actor_critic"
 
     def __init__(self, actor_critic: ActorCritic, observation: ObservationLayout):
         self.actor_critic, self.observation = actor_critic.eval(), observation
-        self._actor = NumpyActor(actor_critic)
+        self.reads_tokens = actor_critic.spec.pooling in TOKEN_POOLINGS
+        """Whether the policy pools the patch tokens itself (then its encoder runs on torch: TOKEN_RUNTIMES)."""
+        self._actor = None if self.reads_tokens else NumpyActor(actor_critic)
 
     @property
     def embed_dim(self) -> int:
         return self.actor_critic.spec.embed_dim
 
     def features(self, encoder: FrozenEncoder, pixels: np.ndarray) -> np.ndarray:
-        """pixels (1, S, S, 3) uint8 -> (D,) float32: the encoder's embedding."""
-        return encoder.encode(pixels)[0]
+        """pixels (1, S, S, 3) uint8 -> float32: the encoder's embedding (D,), or for a token pooling the policy's
+        projected pooling of the patch tokens (128,) (ActorCritic.image_features)."""
+        if not self.reads_tokens:
+            return encoder.encode(pixels)[0]
+        tokens = torch.from_numpy(encoder.encode_tokens(pixels)[:, 1:])
+        with torch.inference_mode():
+            return self.actor_critic.image_features({"tokens": tokens})[0].numpy()
 
     def act(self, embedding: np.ndarray, position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
-        return self._actor(np.asarray(embedding, np.float64), self.observation.proprio(position, velocity))
+        proprio = self.observation.proprio(position, velocity)
+        if self._actor is not None:
+            return self._actor(np.asarray(embedding, np.float64), proprio)
+        with torch.inference_mode():
+            image = torch.from_numpy(np.asarray(embedding, np.float32))[None]
+            action = self.actor_critic.act_on_image_features(image, torch.from_numpy(proprio).float()[None])
+        return action[0].double().numpy()
 
     def describe(self, meta: dict) -> str:
         return f"policy {self.actor_critic.spec.hidden_sizes}, trained {meta['training']['global_step']} steps"
@@ -517,6 +532,7 @@ class BCHead:
     joint positions (radians, unscaled, as the benchmark's closed-loop evaluation gives them) to an action."""
 
     kind = "bc"
+    reads_tokens = True
 
     def __init__(self, policy: BCPolicy):
         self.policy = policy.eval()
@@ -686,21 +702,24 @@ def load_bundle(
     """Verify and load a bundle (no network, no pickle). precision, device, runtime, threads: as
     learner.vision.encoder.FrozenEncoder, and runtime "fastest": the faster for one frame at a time, by measurement
     (learner.vision.encoder.fastest_single_frame_encoder; its figures in bundle.encoder_ms_per_frame). A BC
-    bundle runs its encoder on torch (BC_RUNTIMES): "fastest" then loads torch, saying why in
-    bundle.runtime_note (and the summary), and another runtime is refused."""
+    bundle, and an actor-critic with a token pooling, run the encoder on torch (TOKEN_RUNTIMES): "fastest" then
+    loads torch, saying why in bundle.runtime_note (and the summary), and another runtime is refused."""
     bundle_dir = Path(bundle_dir)
     meta = verify_bundle(bundle_dir)
     _check_layout(meta)
     head = load_head(bundle_dir, meta)
     note = ""
-    if head.kind == "bc":
-        if runtime not in BC_RUNTIMES:
+    if head.reads_tokens:
+        policy = (
+            "a BC policy" if isinstance(head, BCHead) else f"a {head.actor_critic.spec.pooling}-pooling actor-critic"
+        )
+        if runtime not in TOKEN_RUNTIMES:
             raise BundleError(
-                f"encoder runtime {runtime!r} outputs pooled embeddings only, and the BC policy of {bundle_dir} "
-                f"pools every token itself: use one of {list(BC_RUNTIMES)}"
+                f"encoder runtime {runtime!r} outputs pooled embeddings only, and {policy} ({bundle_dir}) "
+                f"pools the tokens itself: use one of {list(TOKEN_RUNTIMES)}"
             )
         if runtime == "fastest":
-            runtime, note = "torch", "encoder runtime torch: a BC policy pools every token, which only torch outputs"
+            runtime, note = "torch", f"encoder runtime torch: {policy} pools the tokens, which only torch outputs"
 
     def make_vit():
         return load_vit(bundle_dir / ENCODER_WEIGHTS, config=config_from_dict(meta["encoder"]["vit_config"]))

@@ -36,14 +36,10 @@ import torch
 from torch import nn
 from torch.distributions import Normal
 
+from learner.rl.config import POOLINGS, TOKEN_POOLINGS
 from learner.vision.pooling import AttentivePooling, SpatialSoftArgmax
 
 OBS_KINDS = ("oracle", "pixels")
-POOLINGS = ("embedding", "map", "keypoints")
-"""How a pixels policy gets its image vector: the encoder's own pooled "embedding", or "map" or "keypoints" over
-its patch tokens."""
-TOKEN_POOLINGS = ("map", "keypoints")
-"""The poolings whose policy observation is the patch tokens rather than the pooled embedding."""
 PIXEL_PROJECTION_DIM = 128
 """Width of each of the embedding and proprio projections in the pixel input (MVP: 128 + 128)."""
 
@@ -128,6 +124,21 @@ class ActorCriticSpec:
         return self.actor_obs_shapes
 
 
+def pixels_spec(action_dim: int, proprio_dim: int, encoder, pooling: str = "embedding", **fields) -> ActorCriticSpec:
+    """The spec of a pixels policy over `encoder` (a learner.vision.encoder.FrozenEncoder: its width D, and its
+    patch count L for a token pooling); fields: the spec's other fields."""
+    num_tokens = encoder.config.num_patches if pooling in TOKEN_POOLINGS else 0
+    return ActorCriticSpec(
+        "pixels",
+        action_dim,
+        embed_dim=encoder.embed_dim,
+        proprio_dim=proprio_dim,
+        pooling=pooling,
+        num_tokens=num_tokens,
+        **fields,
+    )
+
+
 def _mlp(input_dim: int, hidden_sizes: tuple[int, ...], output_dim: int, head_gain: float) -> nn.Sequential:
     """SELU MLP with orthogonal init: gain sqrt(2) on hidden layers, `head_gain` on the output layer."""
     sizes = (input_dim, *hidden_sizes)
@@ -182,14 +193,21 @@ class ActorCritic(nn.Module):
         self._require(obs, self.spec.actor_obs_shapes)
         if self.spec.obs_kind == "oracle":
             return obs["state"]
+        return torch.cat([self.image_features(obs), self.proprio_projection(obs["proprio"])], dim=-1)
+
+    def image_features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The image half of a pixels policy's input encoding: obs["embedding"] (N, D) or obs["tokens"] (N, L, D)
+        -> (N, 128), normed, pooled (token poolings) and projected. A robot computes it once per camera frame."""
         if self.token_pooling is not None:
-            embedding = self.embedding_projection(self.token_pooling(self.embedding_norm(obs["tokens"])))
-        elif self.keypoints is not None:
+            return self.embedding_projection(self.token_pooling(self.embedding_norm(obs["tokens"])))
+        if self.keypoints is not None:
             tokens = self.embedding_norm(obs["tokens"])
-            embedding = self.embedding_projection(torch.cat([tokens.mean(dim=1), self.keypoints(tokens)], dim=-1))
-        else:
-            embedding = self.embedding_projection(self.embedding_norm(obs["embedding"]))
-        return torch.cat([embedding, self.proprio_projection(obs["proprio"])], dim=-1)
+            return self.embedding_projection(torch.cat([tokens.mean(dim=1), self.keypoints(tokens)], dim=-1))
+        return self.embedding_projection(self.embedding_norm(obs["embedding"]))
+
+    def act_on_image_features(self, image_features: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """The policy mean from image_features() (N, 128) and the proprio (N, P): (N, A)."""
+        return self.actor(torch.cat([image_features, self.proprio_projection(proprio)], dim=-1))
 
     def _require(self, obs: dict[str, torch.Tensor], shapes: dict[str, tuple[int, ...]]) -> None:
         missing = [key for key in shapes if key not in obs]

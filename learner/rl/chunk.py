@@ -19,7 +19,7 @@ class Rollout:
     policy_version: int
     first_sequence: int
     obs: dict[str, np.ndarray]
-    """by key, (T, N, dim)"""
+    """by key, (T, N, *shape): (T, N, dim) for vectors, (T, N, L, D) for patch tokens"""
     actions: np.ndarray
     """(T, N, A)"""
     log_probs: np.ndarray
@@ -33,7 +33,7 @@ class Rollout:
     timeouts: np.ndarray
     """(T, N) 1.0 where that end was a truncation"""
     last_obs: dict[str, np.ndarray]
-    """by key, (N, dim): the observation after the last step"""
+    """by key, (N, *shape): the observation after the last step"""
     last_values: np.ndarray
     """(N,)"""
     episode_returns: np.ndarray
@@ -45,9 +45,10 @@ class Rollout:
 
 
 class ChunkAssembler:
-    def __init__(self, horizon: int, num_envs: int, obs_dims: dict[str, int], action_dim: int):
+    def __init__(self, horizon: int, num_envs: int, obs_shapes: dict[str, tuple[int, ...]], action_dim: int):
+        """obs_shapes: each observation's per-sample shape by key (ActorCriticSpec.obs_shapes)."""
         self.horizon, self.num_envs = horizon, num_envs
-        self.obs = {key: np.zeros((horizon, num_envs, dim), np.float32) for key, dim in obs_dims.items()}
+        self.obs = {key: np.zeros((horizon, num_envs, *shape), np.float32) for key, shape in obs_shapes.items()}
         self.actions = np.zeros((horizon, num_envs, action_dim), np.float32)
         self.per_step = {
             name: np.zeros((horizon, num_envs), np.float32)
@@ -82,7 +83,7 @@ class ChunkAssembler:
         log_probs: np.ndarray,
         values: np.ndarray,
     ) -> None:
-        """The action taken at EnvStep `sequence` under policy `version`: obs by key (N, dim), actions (N, A)."""
+        """The action taken at EnvStep `sequence` under policy `version`: obs by key (N, *shape), actions (N, A)."""
         if self.awaiting_outcome or self.full:
             raise RuntimeError("ChunkAssembler.add_action: the previous step is not complete or the chunk is full")
         if self.empty:
@@ -119,7 +120,7 @@ class ChunkAssembler:
         self.awaiting_outcome = False
 
     def rollout(self, actor_id: str, last_obs: dict[str, np.ndarray], last_values: np.ndarray) -> Rollout:
-        """The full chunk with the observation after its last step (N, dim) and that observation's value (N,)."""
+        """The full chunk with the observation after its last step (N, *shape) and that observation's value (N,)."""
         if not self.full:
             raise RuntimeError(f"chunk has {self.steps} of {self.horizon} steps")
         episodes = np.asarray(self.episodes, np.float32).reshape(-1, 3)

@@ -9,6 +9,11 @@ No torch and no ROS here: the supervisor checks run configurations against these
 from dataclasses import dataclass
 
 OBS_KINDS = ("pixels", "oracle")
+POOLINGS = ("embedding", "map", "keypoints")
+"""How a pixels policy gets its image vector: the encoder's own pooled "embedding", or "map" or "keypoints" over
+its patch tokens (learner.rl.actor_critic)."""
+TOKEN_POOLINGS = ("map", "keypoints")
+"""The poolings whose policy observation is the patch tokens rather than the pooled embedding."""
 LR_SCHEDULES = ("cosine", "constant")
 
 
@@ -41,6 +46,11 @@ class PolicySetup:
     """With asymmetric_critic: the actor's input encoding also predicts the oracle state, an auxiliary loss
     (learner.rl.actor_critic, PPOConfig.state_prediction_coef) that trains the image head by regression. Off:
     none (MVP)."""
+    pooling: str = "embedding"
+    """How the pixels policy pools the frozen encoder's output (POOLINGS): "embedding" (MVP's: the encoder's own
+    CLS or patch mean), "map" (attentive pooling over the patch tokens, trained with the policy) or "keypoints"
+    (the tokens' mean and learned keypoints' image coordinates). In the graph, "map" and "keypoints" make the
+    encoder node publish the patch tokens (TokenBatch) instead of the pooled embedding."""
 
     def __post_init__(self):
         _next_post_init(self, PolicySetup)
@@ -52,6 +62,10 @@ class PolicySetup:
             raise ValueError(f"obs_kind must be one of {OBS_KINDS}, got {self.obs_kind!r}")
         if self.init_std <= 0:
             raise ValueError(f"init_std must be positive, got {self.init_std}")
+        if self.pooling not in POOLINGS:
+            raise ValueError(f"pooling must be one of {POOLINGS}, got {self.pooling!r}")
+        if self.pooling in TOKEN_POOLINGS and self.obs_kind != "pixels":
+            raise ValueError(f"pooling {self.pooling!r} needs obs_kind 'pixels' (it pools the encoder's patch tokens)")
 
 
 @dataclass

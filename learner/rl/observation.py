@@ -3,7 +3,8 @@
 import numpy as np
 import torch
 
-from learner.rl.actor_critic import TOKEN_POOLINGS, ActorCritic
+from learner.rl.actor_critic import ActorCritic
+from learner.rl.config import TOKEN_POOLINGS
 
 
 class PolicyObservation:

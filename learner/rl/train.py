@@ -20,7 +20,7 @@ import torch
 
 from learner.config_cli import add_config_arguments
 from learner.metrics import MetricsLog, plot_learning_curve, progress_line, read_metrics
-from learner.rl.actor_critic import POOLINGS, TOKEN_POOLINGS, ActorCritic, ActorCriticSpec
+from learner.rl.actor_critic import ActorCritic, ActorCriticSpec, pixels_spec
 from learner.rl.checkpoint import load_checkpoint, save_checkpoint
 from learner.rl.config import PolicySetup, PPOConfig, TrainingBudget
 from learner.rl.envs import EVAL_SEED_OFFSET, EpisodeWindow, make_sim_env
@@ -56,11 +56,6 @@ class TrainConfig(TrainingBudget, PolicySetup):
     OMP_WAIT_POLICY=PASSIVE (deploy/env.sh: idle OpenMP threads sleep, so that processes sharing the cores do not
     spin) every parallel region pays a wake-up that costs more than a second thread gains (measured:
     docs/results/ppo-update-threads.md)."""
-    pooling: str = "embedding"
-    """How the pixels policy pools the frozen encoder's output (learner.rl.actor_critic.POOLINGS): "embedding"
-    (MVP's: the encoder's own CLS or patch mean), "map" (attentive pooling over the patch tokens, trained with
-    the policy) or "keypoints" (the tokens' mean and learned keypoints' image coordinates). "map" and "keypoints"
-    run in this trainer only: the graph's encoder node publishes pooled embeddings."""
     resume: str = ""
     """Checkpoint stem to resume from (run_dir/checkpoints/iter_NNNNNN); its configs replace the flags."""
 
@@ -69,8 +64,6 @@ class TrainConfig(TrainingBudget, PolicySetup):
         for name in ("num_envs", "num_workers", "horizon", "torch_threads", "update_threads"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
-        if self.pooling not in POOLINGS:
-            raise ValueError(f"TrainConfig.pooling must be one of {POOLINGS}, got {self.pooling!r}")
         if self.eval_every and not self.eval_episodes:
             raise ValueError("eval_every needs eval_episodes > 0")
         if self.total_steps < self.num_envs * self.horizon:
@@ -151,13 +144,11 @@ def train(cfg: TrainConfig, ppo_cfg: PPOConfig, make_env=None) -> dict[str, floa
                 spec = ActorCriticSpec("oracle", env.action_dim, state_dim=env.state_dim, init_std=cfg.init_std)
             else:
                 assert encoder is not None  # loaded above for the pixel observations
-                spec = ActorCriticSpec(
-                    "pixels",
+                spec = pixels_spec(
                     env.action_dim,
-                    embed_dim=encoder.embed_dim,
-                    proprio_dim=env.proprio_dim,
-                    pooling=cfg.pooling,
-                    num_tokens=encoder.config.num_patches if cfg.pooling in TOKEN_POOLINGS else 0,
+                    env.proprio_dim,
+                    encoder,
+                    cfg.pooling,
                     init_std=cfg.init_std,
                     critic_state_dim=env.state_dim if cfg.asymmetric_critic else 0,
                     state_decoder=cfg.predict_state,

@@ -27,6 +27,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ImageBatch.msg"
   "msg/PolicyWeights.msg"
   "msg/RolloutChunk.msg"
+  "msg/TokenBatch.msg"
   "msg/TrainingMetrics.msg"
   DEPENDENCIES std_msgs sensor_msgs
 )
