@@ -49,7 +49,14 @@ from learner.rl.config import TOKEN_POOLINGS
 from msgs_py.fields import MAX_MAGNITUDE
 from msgs_py.metrics import read_metrics
 from msgs_py.rollout import rollout_msg
-from msgs_py.steps import EnvStepArrays, action_batch_msg, embedding_batch_msg, env_step_msg, token_batch_msg
+from msgs_py.steps import (
+    EnvStepArrays,
+    action_batch_msg,
+    embedding_batch_msg,
+    env_step_msg,
+    read_token_batch,
+    token_batch_msg,
+)
 from msgs_py.topics import METRICS, POLICY_WEIGHTS, ROLLOUTS
 from msgs_py.weights import _signature, pack_weights
 from nodes.graph import METRICS_QOS, ROLLOUT_QOS, STEP_QOS, WEIGHTS_QOS
@@ -445,6 +452,45 @@ def test_encoder_node_counts_every_malformed_image_batch(tmp_path):
         finally:
             stop_node(process, log)
     report("encoder", [images], started, figures)
+
+
+@pytest.mark.timeout(120)
+def test_encoder_node_with_token_output_answers_with_the_patch_tokens_in_half_precision(tmp_path):
+    """output:=tokens: each ImageBatch is answered on <ns>/tokens with its sequence and the encoder's patch tokens,
+    in env order and without the CLS token, as the same encoder makes them offline, rounded to half precision."""
+    from learner.vision.encoder import load_encoder  # torch's ViT: only this test needs it here
+
+    ns = "/tok_enc"
+    process, log = start_node(
+        "encoder_node",
+        tmp_path,
+        *params(
+            encoder=ENCODER,
+            sim_namespaces=[ns],
+            output="tokens",
+            precision="fp32",  # on every CPU: the comparison below is with fp32's tokens
+            diagnostics_period_s=DIAGNOSTICS_PERIOD_S,
+        ),
+    )
+    with Driver("encoder") as driver:
+        answers: list[TokenBatch] = []
+        driver.node.create_subscription(TokenBatch, f"{ns}/tokens", answers.append, STEP_QOS)
+        images = driver.topic(
+            ImageBatch, f"{ns}/images", STEP_QOS, (malformed(f"{ns}/images"), "counters/embedding_batches")
+        )
+        try:
+            driver.wait_ready(process, log)
+            cases = EncoderCases(np.random.default_rng(SEED), images)
+            good = cases.batch([image(cases.rng, 64, 64) for _ in range(3)])
+            driver.send([(images, serialize_message(good))])
+            assert driver.spin_until(lambda: bool(answers), 20), log.read_text()[-3000:]
+        finally:
+            stop_node(process, log)
+    answer = answers[-1]
+    pixels = np.stack([np.frombuffer(bytes(i.data), np.uint8).reshape(64, 64, 3) for i in good.images])
+    expected = load_encoder(ENCODER, precision="fp32").encode_tokens(pixels)[:, 1:]
+    assert (answer.sequence, answer.encoder, answer.num_envs, answer.num_tokens) == (good.sequence, ENCODER, 3, 64)
+    np.testing.assert_allclose(read_token_batch(answer), expected, rtol=2**-10, atol=1e-4)
 
 
 # --- actor node: EnvStep, EmbeddingBatch, PolicyWeights -------------------------------------------------------------
