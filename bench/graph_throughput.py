@@ -34,7 +34,7 @@ import torch  # noqa: E402
 
 from bench.machine import cpu_description  # noqa: E402
 from bench.supervised import start_supervisor  # noqa: E402
-from learner.rl.config import POOLINGS, TOKEN_POOLINGS  # noqa: E402
+from learner.rl.config import POOLINGS, encoder_output  # noqa: E402
 
 
 def one_process(args) -> float:
@@ -143,7 +143,7 @@ def encoder_node(args, work: Path) -> float:
     from msgs_py.topics import EMBEDDINGS, IMAGES, TOKENS
     from nodes.graph import STEP_QOS
 
-    tokens = args.pooling in TOKEN_POOLINGS
+    tokens = encoder_output(args.pooling) == "tokens"
 
     namespaces = [f"/bench{k}" for k in range(args.num_sims)]
     env = {k: v for k, v in os.environ.items() if k != "_ROS_WHEELS_BOOTSTRAP_COMPLETE"}
@@ -161,7 +161,7 @@ def encoder_node(args, work: Path) -> float:
             "-p",
             f"max_batch:={args.num_sims * args.envs_per_sim}",
             "-p",
-            f"output:={'tokens' if tokens else 'embeddings'}",
+            f"output:={encoder_output(args.pooling)}",
         ],
         cwd=REPO,
         env=env,
@@ -224,7 +224,7 @@ def offline_encoder(args) -> float:
     while time.monotonic() < deadline:
         if started is None and time.monotonic() > deadline - args.seconds:
             started, images = time.monotonic(), 0
-        if args.pooling in TOKEN_POOLINGS:
+        if encoder_output(args.pooling) == "tokens":
             encoder.encode_tokens(batch)
         else:
             encoder.encode(batch)

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from learner.rl.config import TOKEN_POOLINGS, PolicySetup
+from learner.rl.config import PolicySetup, encoder_output
 from msgs_py.topics import ACTIONS, EMBEDDINGS, ENV_STEP, IMAGES, METRICS, ROLLOUTS, TOKENS, sim_namespace
 from nodes.parameters import ROLE_PARAMETERS, check_role_parameters
 
@@ -110,7 +110,7 @@ class RunConfig(PolicySetup):
                 f"run config [learner] sets {sorted(policy_fields)}: set them at the top level, for every node"
             )
         output = self.parameters.get("encoder", {}).get("output")
-        if output is not None and output != ("tokens" if self.pooling in TOKEN_POOLINGS else "embeddings"):
+        if output is not None and output != encoder_output(self.pooling):
             raise ValueError(
                 f"run config [parameters.encoder] output {output!r} does not suit pooling {self.pooling!r}; "
                 "leave it out: the run sets it from the pooling"
@@ -172,7 +172,7 @@ def run_processes(config: RunConfig) -> dict[str, list[str]]:
     extra = config.parameters
     if config.graph:
         pixels = config.obs_kind == "pixels"
-        tokens = config.pooling in TOKEN_POOLINGS
+        tokens = encoder_output(config.pooling) == "tokens"
         namespaces = [sim_namespace(k) for k in range(config.num_sim_nodes)]
         for k, namespace in enumerate(namespaces):
             processes[f"sim{k}"] = _node(
@@ -208,7 +208,7 @@ def run_processes(config: RunConfig) -> dict[str, list[str]]:
                 {
                     "encoder": config.encoder,
                     "sim_namespaces": namespaces,
-                    "output": "tokens" if tokens else "embeddings",
+                    "output": encoder_output(config.pooling),
                     **extra.get("encoder", {}),
                 },
             )
@@ -237,8 +237,10 @@ def run_processes(config: RunConfig) -> dict[str, list[str]]:
             # A token run's chunks and tokens hold L x D numbers per env step (64 x 192 for the default
             # encoder): 4 and 2 times the bytes of the images. Both follow from the recorded images, env steps and
             # weights (replay re-encodes them), so such a run records them only when asked to (`exclude`).
-            unrecorded = [ROLLOUTS] if tokens else []
-            if not tokens:
+            unrecorded = []
+            if tokens:
+                unrecorded.append(ROLLOUTS)
+            else:
                 topics.append(f"{ROLLOUTS}:{ours}RolloutChunk")
             for namespace in namespaces:
                 topics += [f"{namespace}/{ENV_STEP}:{ours}EnvStep", f"{namespace}/{ACTIONS}:{ours}ActionBatch"]

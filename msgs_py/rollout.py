@@ -16,9 +16,9 @@ PER_STEP_FIELDS = ("log_probs", "values", "rewards", "dones", "timeouts")
 EPISODE_FIELDS = ("episode_returns", "episode_lengths", "episode_successes")
 
 
-def width(obs: np.ndarray) -> int:
-    """The columns one observation (T, N, *shape) takes in the message: the product of its shape."""
-    return int(np.prod(obs.shape[2:]))
+def columns(shape: tuple[int, ...]) -> int:
+    """The columns an observation of per-sample `shape` takes in the message's obs block."""
+    return int(np.prod(shape))
 
 
 def rollout_msg(rollout: Rollout, header: Header | None = None) -> RolloutChunk:
@@ -46,6 +46,7 @@ def rollout_msg(rollout: Rollout, header: Header | None = None) -> RolloutChunk:
     episode_count = rollout.episode_returns.shape
     if any(getattr(rollout, name).shape != episode_count for name in EPISODE_FIELDS):
         raise ValueError("rollout episode_returns, episode_lengths and episode_successes differ in length")
+    dims = [columns(rollout.obs[key].shape[2:]) for key in keys]
     msg = RolloutChunk(
         actor_id=rollout.actor_id,
         policy_version=rollout.policy_version,
@@ -54,13 +55,13 @@ def rollout_msg(rollout: Rollout, header: Header | None = None) -> RolloutChunk:
         num_envs=num_envs,
         action_dim=action_dim,
         obs_keys=keys,
-        obs_dims=[width(rollout.obs[key]) for key in keys],
+        obs_dims=dims,
     )
     if header is not None:
         msg.header = header
-    flat = [rollout.obs[key].reshape(num_steps, num_envs, width(rollout.obs[key])) for key in keys]
+    flat = [rollout.obs[key].reshape(num_steps, num_envs, dim) for key, dim in zip(keys, dims, strict=True)]
     msg.obs = float32_field(np.concatenate(flat, axis=2))
-    last = [rollout.last_obs[key].reshape(num_envs, width(rollout.obs[key])) for key in keys]
+    last = [rollout.last_obs[key].reshape(num_envs, dim) for key, dim in zip(keys, dims, strict=True)]
     msg.last_obs = float32_field(np.concatenate(last, axis=1))
     for name in ("actions", "last_values", *PER_STEP_FIELDS, *EPISODE_FIELDS):
         setattr(msg, name, float32_field(getattr(rollout, name)))
@@ -93,7 +94,7 @@ def read_rollout(
     if len(keys) != len(dims):
         raise ValueError(f"RolloutChunk has {len(keys)} obs_keys but {len(dims)} obs_dims")
     if obs_shapes is not None:
-        expected = {key: int(np.prod(shape)) for key, shape in obs_shapes.items()}
+        expected = {key: columns(shape) for key, shape in obs_shapes.items()}
         if dict(zip(keys, dims, strict=True)) != expected:
             raise ValueError(f"RolloutChunk observations {dict(zip(keys, dims, strict=True))}, expected {expected}")
     check_dim("RolloutChunk action_dim", msg.action_dim, action_dim)

@@ -32,7 +32,7 @@ from precontrol_interfaces.msg import ActionBatch, EmbeddingBatch, EnvStep, Poli
 
 from learner.rl.actor_critic import ActorCritic, ActorCriticSpec
 from learner.rl.chunk import ChunkAssembler
-from learner.rl.config import TOKEN_POOLINGS
+from learner.rl.config import encoder_output
 from msgs_py.rollout import rollout_msg
 from msgs_py.steps import EnvStepArrays, action_batch_msg, read_embedding_batch, read_env_step, read_token_batch
 from msgs_py.topics import ACTIONS, EMBEDDINGS, ENV_STEP, POLICY_WEIGHTS, ROLLOUTS, TOKENS
@@ -211,10 +211,10 @@ class ActorNode(PrecontrolNode[ActorNodeConfig]):
             self.diagnostics.count("encoder_mismatches")
             raise ValueError(f"{kind} from encoder {msg.encoder!r}, the policy was trained on {encoder!r}")
         if self.policy is not None and kind not in self.policy.spec.obs_shapes:
-            output = "tokens" if self.policy.spec.pooling in TOKEN_POOLINGS else "embeddings"
+            pooling = self.policy.spec.pooling
             raise ValueError(
-                f"{kind} frames, but policy version {self.version} (pooling {self.policy.spec.pooling!r}) does not "
-                f"read {kind}: the encoder node must run with output:={output}"
+                f"{kind} frames, but policy version {self.version} (pooling {pooling!r}) does not read {kind}: the "
+                f"encoder node must run with output:={encoder_output(pooling)}"
             )
 
     def read_embeddings(self, msg: EmbeddingBatch) -> tuple[StepKey, Frame]:

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from precontrol_interfaces.msg import EmbeddingBatch, ImageBatch, TokenBatch
 
+from learner.rl.config import ENCODER_OUTPUTS
 from learner.vision.encoder import load_encoder
 from msgs_py.steps import embedding_batch_msg, read_image_batch, token_batch_msg
 from msgs_py.topics import EMBEDDINGS, IMAGES, TOKENS
@@ -43,8 +44,8 @@ class EncoderNode(PrecontrolNode[EncoderNodeConfig]):
     def __init__(self):
         super().__init__("encoder", EncoderNodeConfig)
         c = self.config
-        if c.output not in ("embeddings", "tokens"):
-            raise ValueError(f"output must be 'embeddings' or 'tokens', got {c.output!r}")
+        if c.output not in ENCODER_OUTPUTS:
+            raise ValueError(f"output must be one of {ENCODER_OUTPUTS}, got {c.output!r}")
         torch.set_num_threads(c.torch_threads)
         self.encoder = load_encoder(c.encoder, precision=c.precision, runtime=c.runtime)
         started = time.monotonic()

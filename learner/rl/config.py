@@ -14,6 +14,16 @@ POOLINGS = ("embedding", "map", "keypoints")
 its patch tokens (learner.rl.actor_critic)."""
 TOKEN_POOLINGS = ("map", "keypoints")
 """The poolings whose policy observation is the patch tokens rather than the pooled embedding."""
+ENCODER_OUTPUTS = ("embeddings", "tokens")
+"""What the graph's encoder node publishes (nodes.parameters.EncoderNodeConfig.output)."""
+
+
+def encoder_output(pooling: str) -> str:
+    """The encoder node output (ENCODER_OUTPUTS) a policy of `pooling` reads: the patch tokens for a token
+    pooling, else the pooled embeddings."""
+    return "tokens" if pooling in TOKEN_POOLINGS else "embeddings"
+
+
 LR_SCHEDULES = ("cosine", "constant")
 
 
