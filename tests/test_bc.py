@@ -251,3 +251,24 @@ def test_the_table_command_writes_its_files_and_resumes(tmp_path):
     assert (tmp_path / "success.png").stat().st_size > 0 and (tmp_path / "curves" / "FrankaReach.png").is_file()
     main(argv.split())  # everything finished: nothing runs again
     assert json.loads((tmp_path / "results.json").read_text())["this_invocation"]["runs"] == 0
+
+
+def test_the_table_in_two_jobs_makes_every_run_once_and_any_worker_count_resumes_it(tmp_path):
+    from learner.benchmark.pvm import main
+
+    argv = "--tasks FrankaReach --encoders random --poolings map --seeds 0,1 --demos 1 --steps 40 "
+    argv += f"--eval-every 20 --episodes 1 --out {tmp_path}"
+    main([*argv.split(), "--workers", "1", "--jobs", "2"])
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert sorted(r["cell"]["seed"] for r in results["runs"]) == [0, 1]
+    claimed = sorted(p.name for p in (tmp_path / "claims").rglob("seed*"))
+    assert claimed == ["seed0", "seed1"]  # each run claimed by one job
+    invocation = results["this_invocation"]
+    assert invocation["runs"] == 2 and invocation["jobs"] == 2
+    # both jobs' costs reach the parent: two runs of 40 steps with 2 evaluations each
+    assert invocation["seconds_by_phase"]["bc"] > 0 and invocation["seconds_by_phase"]["evaluation"] > 0
+    assert "(2) |" in (tmp_path / "table.md").read_text()  # both seeds in the one cell
+    assert (tmp_path / "curves" / "FrankaReach.png").stat().st_size > 0  # two lines of one colour
+    assert not list(tmp_path.rglob(".*.png")) and not list(tmp_path.glob(".*.json"))  # no file left half-replaced
+    main([*argv.split(), "--workers", "2"])  # the sim worker count is not part of the protocol
+    assert json.loads((tmp_path / "results.json").read_text())["this_invocation"]["runs"] == 0

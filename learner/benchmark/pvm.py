@@ -3,6 +3,7 @@ the revisit paper's protocol (after R3M and VC-1) on precontrol's eight tasks.
 
     precontrol-bench-pvm [--tasks FrankaReach,...] [--encoders default,random,dinov2-vits14,PATH]
         [--poolings map,cls,mean] [--seeds 0,1,2] [--demos 25] [--episodes 25] [--eval-every 4000] [--out DIR]
+        [--jobs 2 --workers 1]
 
 For each task: 25 successful scripted-expert episodes recorded to MCAP (learner.benchmark.demos); each encoder's
 tokens of their frames, encoded once and cached (learner.benchmark.features); then one run per (encoder,
@@ -12,14 +13,20 @@ the best checkpoint counts. Into --out go a markdown table (task x encoder x poo
 the average), a JSON of every run, a bar chart and per-task learning curves (PNG), and each run's best policy
 (cells/.../seed<k>.safetensors with its .json), which `precontrol-bundle export-bc` packs for the policy node.
 Finished runs are skipped when the command is run again, so a stopped table resumes, and a new encoder adds its
-row without re-running the others.
+row without re-running the others. With --jobs N the runs go to N processes side by side (run_in_jobs).
 """
 
 import argparse
+import fcntl
+import functools
 import json
 import math
+import multiprocessing
 import os
+import shutil
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -36,7 +43,7 @@ from tqdm import tqdm  # noqa: E402
 
 from learner.benchmark.bc import BCConfig, BCData, BCPolicy, PolicyShape, history_index, train_bc  # noqa: E402
 from learner.benchmark.closed_loop import ClosedLoopEvaluator, EvalSettings, wilson_interval  # noqa: E402
-from learner.benchmark.demos import DemoSpec, ensure_demos, load_demos  # noqa: E402
+from learner.benchmark.demos import DemoSet, DemoSpec, ensure_demos, load_demos  # noqa: E402
 from learner.benchmark.features import (  # noqa: E402
     NamedEncoder,
     bag_digest,
@@ -76,6 +83,10 @@ class PVMBenchConfig:
     """The BC training of each run."""
     evaluation: EvalSettings = field(default_factory=EvalSettings)
     """How each checkpoint is evaluated."""
+    jobs: int = 1
+    """Processes that run the table's runs side by side, one torch thread each (not part of the protocol: a run's
+    result does not depend on it). On a 2-core machine, 2 jobs with 1 sim worker each keep both cores busy while
+    one job renders and the other encodes or trains."""
 
     def __post_init__(self):
         unknown = [t for t in self.tasks if t not in TASKS and not is_metaworld(t)]
@@ -88,6 +99,8 @@ class PVMBenchConfig:
             raise ValueError(f"render_size must be positive, got {self.render_size}")
         if not 0 < self.eval_every <= self.bc.steps:
             raise ValueError(f"eval_every must be in 1..steps={self.bc.steps}, got {self.eval_every}")
+        if self.jobs < 1:
+            raise ValueError(f"jobs must be at least 1, got {self.jobs}")
 
     @property
     def eval_steps(self) -> list[int]:
@@ -98,7 +111,7 @@ class PVMBenchConfig:
         """What a run's result depends on besides its cell (task, encoder, pooling, seed), as JSON reads it
         back (tuples as lists), so that it compares equal to a stored one. Settings added after runs were
         stored (render_size, bc.history) appear only where they differ from their default, so those runs
-        still count."""
+        still count. The sim worker count is left out: the envs are seeded one by one, so it changes no result."""
         bc = asdict(self.bc)
         if bc["history"] == BCConfig.history:
             del bc["history"]
@@ -107,7 +120,7 @@ class PVMBenchConfig:
             "demos": self.demos,
             "eval_steps": self.eval_steps,
             "bc": bc,
-            "evaluation": asdict(self.evaluation),
+            "evaluation": _evaluation_protocol(asdict(self.evaluation)),
         }
         if self.render_size != PVMBenchConfig.render_size:
             protocol["render_size"] = self.render_size
@@ -116,6 +129,12 @@ class PVMBenchConfig:
 
 def _as_json(value):
     return json.loads(json.dumps(value))
+
+
+def _evaluation_protocol(evaluation: dict) -> dict:
+    """EvalSettings as a protocol compares it: without num_workers, which runs stored before it was left out
+    still carry."""
+    return {k: v for k, v in evaluation.items() if k != "num_workers"}
 
 
 @dataclass(frozen=True)
@@ -140,61 +159,26 @@ class Costs:
 
 
 def run_table(cfg: PVMBenchConfig, out: Path, log=print) -> dict:
-    """Every pending run of the table, then the table's files. -> the results JSON."""
+    """Every pending run of the table (in cfg.jobs processes), then the table's files. -> the results JSON."""
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    costs = Costs()
     cells = [
         Cell(t, encoder_name(e), p, s) for t in cfg.tasks for e in cfg.encoders for p in cfg.poolings for s in cfg.seeds
     ]
     pending = [c for c in cells if not finished(c.path(out), cfg, c)]
     log(f"[pvm] {len(cells)} runs, {len(cells) - len(pending)} already finished; {len(pending)} to run -> {out}")
-    named: dict[str, NamedEncoder] = {}
-    sources = {encoder_name(e): e for e in cfg.encoders}
-    progress = tqdm(total=len(pending), unit="run", desc="pvm", dynamic_ncols=True, mininterval=5)
-    for task in cfg.tasks:
-        task_pending = [c for c in pending if c.task == task]
-        if not task_pending:
-            continue
-        t0 = time.perf_counter()
-        spec = DemoSpec(task, successes=cfg.demos, image_size=cfg.render_size)
-        # Frames of another size are another data set: beside the default's, not over it.
-        demos_root = out / ("demos" if cfg.render_size == PVMBenchConfig.render_size else f"demos-{cfg.render_size}px")
-        bag_dir = ensure_demos(spec, demos_root, log=log)
-        demos = load_demos(bag_dir)
-        digest = bag_digest(bag_dir)
-        costs.add("demos", time.perf_counter() - t0)
-        tokens: dict[str, torch.Tensor] = {}
-        evaluators: dict[str, ClosedLoopEvaluator] = {}
-        try:
-            # Seed by seed across the columns, so that a stopped table has every column of a task at one seed
-            # before any column has three.
-            for cell in sorted(task_pending, key=lambda c: cfg.seeds.index(c.seed)):
-                source = sources[cell.encoder]
-                if source not in tokens:
-                    t0 = time.perf_counter()
-                    if source not in named:
-                        named[source] = load_named_encoder(source)
-                    tokens[source] = cached_tokens(out / "features", named[source], task, demos.frames, digest, log=log)
-                    costs.add("encoding", time.perf_counter() - t0)
-                    evaluators[source] = ClosedLoopEvaluator(
-                        task, named[source].encoder, cfg.evaluation, demos.frames.shape[1]
-                    )
-                result = run_cell(cell, cfg, named[source], demos, tokens[source], evaluators[source], out, log)
-                costs.add("bc", result["train_seconds"])
-                costs.add("evaluation", result["eval_seconds"])
-                write_outputs(collect(cells, cfg, out), cfg, out)  # a stopped table keeps what it finished
-                progress.update(1)
-                progress.set_postfix_str(f"{cell.task} {cell.encoder} {cell.pooling} s{cell.seed}")
-        finally:
-            for evaluator in evaluators.values():
-                evaluator.close()
-    progress.close()
+    if cfg.jobs == 1 or not pending:
+        progress = tqdm(total=len(pending), unit="run", desc="pvm", dynamic_ncols=True, mininterval=5)
+        costs = run_cells(cfg, out, cells, pending, log, on_finished=lambda cell: _advance(progress, cell))
+        progress.close()
+    else:
+        costs = run_in_jobs(cfg, out, cells, pending, log)
     total = time.perf_counter() - started
     costs.add("other", max(0.0, total - sum(costs.seconds.values())))
     results = collect(cells, cfg, out)
     results["this_invocation"] = {
         "runs": len(pending),
+        "jobs": cfg.jobs,
         "wall_seconds": round(total, 1),
         "seconds_by_phase": {k: round(v, 1) for k, v in costs.seconds.items()},
     }
@@ -203,11 +187,163 @@ def run_table(cfg: PVMBenchConfig, out: Path, log=print) -> dict:
     return results
 
 
+def _advance(progress: tqdm, cell: Cell) -> None:
+    progress.update(1)
+    progress.set_postfix_str(f"{cell.task} {cell.encoder} {cell.pooling} s{cell.seed}")
+
+
+@contextmanager
+def task_lock(out: Path, task: str) -> Iterator[None]:
+    """Held while a task's demonstrations are recorded and its tokens encoded, so that jobs (or two commands on one
+    --out) that reach a task together record and encode it once; the later one then reads the caches."""
+    path = out / "locks" / f"{task.replace('/', '-')}.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)  # released when the file closes, and by the kernel if the process dies
+        yield
+
+
+def run_cells(
+    cfg: PVMBenchConfig,
+    out: Path,
+    cells: list[Cell],
+    pending: list[Cell],
+    log,
+    on_finished: Callable[[Cell], None] = lambda cell: None,
+    claim: Callable[[Cell], bool] = lambda cell: True,
+    first_task: int = 0,
+) -> Costs:
+    """The pending runs, task by task from tasks[first_task] on (round to the start), each run only where
+    claim(cell) says this process takes it; the table's files after each run. -> this process's costs."""
+    costs = Costs()
+    named: dict[str, NamedEncoder] = {}
+    sources = {encoder_name(e): e for e in cfg.encoders}
+    tasks = list(cfg.tasks[first_task:] + cfg.tasks[:first_task])
+    for task in tasks:
+        task_pending = [c for c in pending if c.task == task]
+        if not task_pending:
+            continue
+        tokens: dict[str, torch.Tensor] = {}
+        evaluators: dict[str, ClosedLoopEvaluator] = {}
+        prepared: tuple[DemoSet, str] | None = None  # the task's demonstrations and their bag's digest
+        try:
+            # Seed by seed across the columns, so that a stopped table has every column of a task at one seed
+            # before any column has three.
+            for cell in sorted(task_pending, key=lambda c: cfg.seeds.index(c.seed)):
+                if not claim(cell):
+                    continue
+                source = sources[cell.encoder]
+                if prepared is None:
+                    t0 = time.perf_counter()
+                    with task_lock(out, task):
+                        prepared = _task_demos(cfg, out, task, log)
+                    costs.add("demos", time.perf_counter() - t0)
+                demos, digest = prepared
+                if source not in tokens:
+                    t0 = time.perf_counter()
+                    if source not in named:
+                        named[source] = load_named_encoder(source)
+                    with task_lock(out, task):
+                        tokens[source] = cached_tokens(
+                            out / "features", named[source], task, demos.frames, digest, log=log
+                        )
+                    costs.add("encoding", time.perf_counter() - t0)
+                    evaluators[source] = ClosedLoopEvaluator(
+                        task, named[source].encoder, cfg.evaluation, demos.frames.shape[1]
+                    )
+                result = run_cell(cell, cfg, named[source], demos, tokens[source], evaluators[source], out, log)
+                costs.add("bc", result["train_seconds"])
+                costs.add("evaluation", result["eval_seconds"])
+                write_outputs(collect(cells, cfg, out), cfg, out)  # a stopped table keeps what it finished
+                on_finished(cell)
+        finally:
+            for evaluator in evaluators.values():
+                evaluator.close()
+    return costs
+
+
+def _task_demos(cfg: PVMBenchConfig, out: Path, task: str, log) -> tuple[DemoSet, str]:
+    """A task's demonstrations, recorded once (learner.benchmark.demos), and the digest of their bag."""
+    spec = DemoSpec(task, successes=cfg.demos, image_size=cfg.render_size)
+    # Frames of another size are another data set: beside the default's, not over it.
+    demos_root = out / ("demos" if cfg.render_size == PVMBenchConfig.render_size else f"demos-{cfg.render_size}px")
+    bag_dir = ensure_demos(spec, demos_root, log=log)
+    return load_demos(bag_dir), bag_digest(bag_dir)
+
+
+def run_in_jobs(cfg: PVMBenchConfig, out: Path, cells: list[Cell], pending: list[Cell], log) -> Costs:
+    """The pending runs in cfg.jobs processes, one torch thread each. Each job starts at its own share of the
+    tasks (so that the jobs record and encode different tasks at first) and goes round all of them; a job takes a
+    run by creating its claim file, so every run is made once. The parent shows the progress, with an ETA, by the
+    runs' result files. A job that fails makes the table fail (exit non-zero) once the others have finished; the
+    runs finished by then are kept."""
+    claims = out / "claims"
+    shutil.rmtree(claims, ignore_errors=True)  # the claims of a stopped invocation: their runs did not finish
+    costs_dir = out / "job-costs"
+    shutil.rmtree(costs_dir, ignore_errors=True)
+    os.environ["OMP_NUM_THREADS"] = "1"  # read by each job's OpenMP as it starts
+    context = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked torch threads or sim state
+    processes = []
+    for k in range(cfg.jobs):
+        first_task = k * len(cfg.tasks) // cfg.jobs
+        process = context.Process(
+            target=_job_main, args=(cfg, out, cells, pending, k, first_task), name=f"pvm-job-{k}", daemon=False
+        )
+        process.start()
+        processes.append(process)
+    progress = tqdm(total=len(pending), unit="run", desc=f"pvm ({cfg.jobs} jobs)", dynamic_ncols=True, mininterval=5)
+    try:
+        while any(p.is_alive() for p in processes):
+            for p in processes:
+                p.join(timeout=5 / len(processes))
+            done = sum(finished(c.path(out), cfg, c) for c in pending)
+            progress.update(done - progress.n)
+    finally:
+        for p in processes:
+            if p.is_alive():  # the parent was stopped (Ctrl-C): stop its jobs too
+                p.terminate()
+                p.join()
+        progress.close()
+    costs = Costs()
+    for path in sorted(costs_dir.glob("job*.json")):
+        for phase, seconds in json.loads(path.read_text()).items():
+            costs.add(phase, seconds)
+    failed = [f"{p.name} (exit {p.exitcode})" for p in processes if p.exitcode != 0]
+    if failed:
+        raise RuntimeError(f"table jobs failed: {', '.join(failed)}; their runs are left pending, see the log above")
+    return costs
+
+
+def _job_main(cfg: PVMBenchConfig, out: Path, cells: list[Cell], pending: list[Cell], index: int, first_task: int):
+    """One job of run_in_jobs, in its own process."""
+    torch.set_num_threads(1)
+
+    def claim(cell: Cell) -> bool:
+        path = out / "claims" / cell.task / cell.encoder / cell.pooling / f"seed{cell.seed}"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        except FileExistsError:
+            return False
+        return True
+
+    def log(line: str) -> None:
+        tqdm.write(f"[job {index}] {line}")
+
+    costs = run_cells(cfg, out, cells, pending, log, claim=claim, first_task=first_task)
+    path = out / "job-costs" / f"job{index}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(costs.seconds))
+
+
 def finished(path: Path, cfg: PVMBenchConfig, cell: Cell) -> bool:
     if not path.is_file():
         return False
     stored = json.loads(path.read_text())
-    return stored.get("protocol") == cfg.protocol() and stored.get("cell") == asdict(cell)
+    protocol = stored.get("protocol")
+    if isinstance(protocol, dict) and isinstance(protocol.get("evaluation"), dict):
+        protocol = {**protocol, "evaluation": _evaluation_protocol(protocol["evaluation"])}
+    return protocol == cfg.protocol() and stored.get("cell") == asdict(cell)
 
 
 def run_cell(
@@ -309,13 +445,25 @@ def collect(cells: list[Cell], cfg: PVMBenchConfig, out: Path) -> dict:
 
 
 def write_outputs(results: dict, cfg: PVMBenchConfig, out: Path) -> None:
-    (out / "results.json").write_text(json.dumps(results, indent=1))
-    (out / "table.md").write_text(markdown_table(results, cfg))
-    bar_chart(results, cfg, out / "success.png")
+    """The table's files, each replaced whole: jobs write them after each of their runs, and a reader (or a
+    kill) meets the old file or the new one."""
+    _replace(out / "results.json", lambda tmp: tmp.write_text(json.dumps(results, indent=1)))
+    _replace(out / "table.md", lambda tmp: tmp.write_text(markdown_table(results, cfg)))
+    _replace(out / "success.png", lambda tmp: bar_chart(results, cfg, tmp))
     curves_dir = out / "curves"
     curves_dir.mkdir(exist_ok=True)
     for task in cfg.tasks:
-        learning_curves(results, task, curves_dir / f"{task.replace('/', '-')}.png")  # metaworld/<task>: a file
+        path = curves_dir / f"{task.replace('/', '-')}.png"  # metaworld/<task>: a file
+        _replace(path, functools.partial(learning_curves, results, task))
+
+
+def _replace(path: Path, write: Callable[[Path], object]) -> None:
+    """write(tmp) makes the file beside `path` under a name of this process (same suffix, for matplotlib), and
+    it then replaces `path` in one step, if it was written."""
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}{path.suffix}")
+    write(tmp)
+    if tmp.exists():
+        tmp.replace(path)
 
 
 def columns(cfg: PVMBenchConfig) -> list[tuple[str, str]]:
@@ -389,7 +537,7 @@ def learning_curves(results: dict, task: str, path: Path) -> None:
     if not runs:
         return
     fig, ax = plt.subplots(figsize=(6.5, 4))
-    colours: dict[str, str] = {}
+    colours: dict[str, object] = {}  # a matplotlib colour: a name or an RGB(A) tuple, as the first line drew it
     for r in sorted(runs, key=lambda r: (r["cell"]["encoder"], r["cell"]["pooling"], r["cell"]["seed"])):
         key = f"{r['cell']['encoder']} {r['cell']['pooling']}"
         line = ax.plot(
@@ -400,7 +548,7 @@ def learning_curves(results: dict, task: str, path: Path) -> None:
             alpha=0.8,
             label=None if key in colours else key,
         )
-        colours.setdefault(key, str(line[0].get_color()))
+        colours.setdefault(key, line[0].get_color())
     ax.set_xlabel("BC step")
     ax.set_ylabel("success rate")
     ax.set_ylim(-0.02, 1.02)
@@ -448,7 +596,15 @@ def parse_config(argv: list[str] | None = None) -> tuple[PVMBenchConfig, Path]:
         "--preset", choices=list(PRESETS), help="named settings: " + "; ".join(f"{k} {v}" for k, v in PRESETS.items())
     )
     parser.add_argument("--episodes", type=int, default=defaults.evaluation.episodes, help="episodes per evaluation")
-    parser.add_argument("--workers", type=int, default=defaults.evaluation.num_workers, help="sim worker processes")
+    parser.add_argument(
+        "--workers", type=int, default=defaults.evaluation.num_workers, help="sim worker processes (of each job)"
+    )
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=defaults.jobs,
+        help="processes running the table's runs side by side, one torch thread each (2 cores: --jobs 2 --workers 1)",
+    )
     parser.add_argument("--out", default="runs/pvm", help="results directory (a second run resumes it)")
     add_config_arguments(parser.add_argument_group("BC training"), BCConfig, skip=("hidden_sizes",))
     preset = parser.parse_known_args(argv)[0].preset
@@ -466,6 +622,7 @@ def parse_config(argv: list[str] | None = None) -> tuple[PVMBenchConfig, Path]:
         render_size=args.render_size,
         bc=bc,
         evaluation=EvalSettings(episodes=args.episodes, num_workers=args.workers),
+        jobs=args.jobs,
     )
     return cfg, Path(args.out)
 
