@@ -215,12 +215,12 @@ def test_closed_loop_evaluation_keeps_each_envs_frames():
 
 
 def test_presets_set_the_protocol_and_flags_still_win():
-    from learner.benchmark.pvm import PVMBenchConfig, parse_config
+    from learner.benchmark.pvm import PVMBenchConfig, parse_command
 
-    cfg, _ = parse_config(["--preset", "cortexbench"])
+    cfg = parse_command(["--preset", "cortexbench"]).config
     assert (cfg.render_size, cfg.eval_every, cfg.bc.proprio, cfg.bc.history) == (256, 1000, True, 3)
     assert cfg.protocol()["render_size"] == 256 and cfg.protocol()["bc"]["history"] == 3
-    cfg, _ = parse_config(["--preset", "revisit", "--eval-every", "4000"])
+    cfg = parse_command(["--preset", "revisit", "--eval-every", "4000"]).config
     assert (cfg.render_size, cfg.eval_every, cfg.bc.proprio, cfg.bc.history) == (224, 4000, False, 1)
     # Runs stored before these settings existed still count: the defaults leave the protocol as it was.
     default = PVMBenchConfig().protocol()
@@ -251,6 +251,10 @@ def test_the_table_command_writes_its_files_and_resumes(tmp_path):
     assert (tmp_path / "success.png").stat().st_size > 0 and (tmp_path / "curves" / "FrankaReach.png").is_file()
     main(argv.split())  # everything finished: nothing runs again
     assert json.loads((tmp_path / "results.json").read_text())["this_invocation"]["runs"] == 0
+    main([*argv.split(), "--seeds", "0,1", "--report-only"])  # a look at a larger table: seed 1 stays pending
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["this_invocation"] == {"runs": 0, "pending": 1} and len(results["runs"]) == 1
+    assert not (tmp_path / "cells" / "FrankaReach" / "random" / "map" / "seed1.json").exists()
 
 
 def test_the_table_in_two_jobs_makes_every_run_once_and_any_worker_count_resumes_it(tmp_path):

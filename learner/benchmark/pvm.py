@@ -162,9 +162,7 @@ def run_table(cfg: PVMBenchConfig, out: Path, log=print) -> dict:
     """Every pending run of the table (in cfg.jobs processes), then the table's files. -> the results JSON."""
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    cells = [
-        Cell(t, encoder_name(e), p, s) for t in cfg.tasks for e in cfg.encoders for p in cfg.poolings for s in cfg.seeds
-    ]
+    cells = table_cells(cfg)
     pending = [c for c in cells if not finished(c.path(out), cfg, c)]
     log(f"[pvm] {len(cells)} runs, {len(cells) - len(pending)} already finished; {len(pending)} to run -> {out}")
     if cfg.jobs == 1 or not pending:
@@ -185,6 +183,22 @@ def run_table(cfg: PVMBenchConfig, out: Path, log=print) -> dict:
     write_outputs(results, cfg, out)
     log(f"[pvm] {len(pending)} runs in {format_duration(total)}: table -> {out / 'table.md'}")
     return results
+
+
+def report(cfg: PVMBenchConfig, out: Path) -> dict:
+    """The table's files from the runs finished so far, running none. -> the results JSON."""
+    cells = table_cells(cfg)
+    results = collect(cells, cfg, out)
+    results["this_invocation"] = {"runs": 0, "pending": len(cells) - len(results["runs"])}
+    write_outputs(results, cfg, out)
+    return results
+
+
+def table_cells(cfg: PVMBenchConfig) -> list[Cell]:
+    """Every run of the table: task x encoder x pooling x seed."""
+    return [
+        Cell(t, encoder_name(e), p, s) for t in cfg.tasks for e in cfg.encoders for p in cfg.poolings for s in cfg.seeds
+    ]
 
 
 def _advance(progress: tqdm, cell: Cell) -> None:
@@ -576,7 +590,18 @@ one frame, a checkpoint evaluated every 1,000 steps) and CortexBench's differenc
 proprioception, a history of 3 frames)."""
 
 
-def parse_config(argv: list[str] | None = None) -> tuple[PVMBenchConfig, Path]:
+@dataclass(frozen=True)
+class TableCommand:
+    """What `precontrol-bench-pvm` was asked for."""
+
+    config: PVMBenchConfig
+    out: Path
+    """The results directory."""
+    report_only: bool = False
+    """Write the table's files from the runs finished so far and run nothing (a look at a table still running)."""
+
+
+def parse_command(argv: list[str] | None = None) -> TableCommand:
     parser = argparse.ArgumentParser(
         prog="precontrol-bench-pvm",
         description=__doc__.split("\n\n")[0],
@@ -606,6 +631,9 @@ def parse_config(argv: list[str] | None = None) -> tuple[PVMBenchConfig, Path]:
         help="processes running the table's runs side by side, one torch thread each (2 cores: --jobs 2 --workers 1)",
     )
     parser.add_argument("--out", default="runs/pvm", help="results directory (a second run resumes it)")
+    parser.add_argument(
+        "--report-only", action="store_true", help="write the table's files from the finished runs; run nothing"
+    )
     add_config_arguments(parser.add_argument_group("BC training"), BCConfig, skip=("hidden_sizes",))
     preset = parser.parse_known_args(argv)[0].preset
     if preset:
@@ -624,12 +652,16 @@ def parse_config(argv: list[str] | None = None) -> tuple[PVMBenchConfig, Path]:
         evaluation=EvalSettings(episodes=args.episodes, num_workers=args.workers),
         jobs=args.jobs,
     )
-    return cfg, Path(args.out)
+    return TableCommand(cfg, Path(args.out), args.report_only)
 
 
 def main(argv: list[str] | None = None) -> None:
-    cfg, out = parse_config(argv)
-    results = run_table(cfg, out, log=lambda line: tqdm.write(line))
+    command = parse_command(argv)
+    cfg, out = command.config, command.out
+    if command.report_only:
+        results = report(cfg, out)
+    else:
+        results = run_table(cfg, out, log=lambda line: tqdm.write(line))
     print((out / "table.md").read_text())
     print(json.dumps({"out": str(out), **results["this_invocation"], "runs_total": len(results["runs"])}))
 
