@@ -189,9 +189,11 @@ class MetaWorldVecEnv(InProcessVecEnv):
             self._write_observation(i)
         return self.records
 
-    def step_records(self, actions: np.ndarray) -> np.ndarray:
+    def step_records(self, actions: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
         self.records[...] = 0
         for i, env in enumerate(self.envs):
+            if active is not None and not active[i]:
+                continue
             reward, success = env.step(np.clip(actions[i], -1.0, 1.0))
             episode = self.episodes[i]
             episode.steps += 1

@@ -117,6 +117,17 @@ class VecEnvAttributes:
             raise ValueError(f"{self.task}: actions contain NaN or inf")
         return actions
 
+    def check_active(self, active) -> np.ndarray | None:
+        """None (every env steps) or an (N,) bool mask of the envs that step."""
+        if active is None:
+            return None
+        mask = np.asarray(active)
+        if mask.shape != (self.num_envs,) or mask.dtype != np.bool_:
+            raise ValueError(
+                f"{self.task}: active must be a ({self.num_envs},) bool mask, got {mask.dtype} {mask.shape}"
+            )
+        return mask
+
 
 class InProcessVecEnv(VecEnvAttributes):
     """A vectorised env whose envs (`self.envs`, each with a close()) step in this process: reset and step come
@@ -127,15 +138,18 @@ class InProcessVecEnv(VecEnvAttributes):
     def reset_records(self, seed: int | None = None) -> np.ndarray:
         raise NotImplementedError
 
-    def step_records(self, actions: np.ndarray) -> np.ndarray:
+    def step_records(self, actions: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
         raise NotImplementedError
 
     def reset(self, seed: int | None = None) -> Observation:
         """The first observations; with `seed`, env i is re-seeded with seed + i first (as EnvConfig.seed)."""
         return split_records(self.reset_records(seed))[0]
 
-    def step(self, actions) -> tuple[Observation, np.ndarray, np.ndarray, dict]:
-        return split_records(self.step_records(self.check_actions(actions)))
+    def step(self, actions, active=None) -> tuple[Observation, np.ndarray, np.ndarray, dict]:
+        """One step of every env, or with `active` ((N,) bool) of those envs only: the others are neither
+        simulated nor rendered and keep their state for a later step; their rows are zeros, done False (an
+        evaluation whose envs finished their episodes stops paying for them)."""
+        return split_records(self.step_records(self.check_actions(actions), self.check_active(active)))
 
     def close(self) -> None:
         for env in self.envs:
@@ -168,9 +182,11 @@ class LocalVecEnv(InProcessVecEnv):
         self.episode_return[:] = 0
         return self.records
 
-    def step_records(self, actions: np.ndarray) -> np.ndarray:
+    def step_records(self, actions: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
         self.records[...] = 0
         for i, env in enumerate(self.envs):
+            if active is not None and not active[i]:
+                continue
             out = env.step(actions[i])
             self.episode_return[i] += out.reward
             r = self.records[i]

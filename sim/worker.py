@@ -1,9 +1,9 @@
 """Envs split over worker processes (one `LocalVecEnv` each) behind the same API as `LocalVecEnv`.
 
 A worker is `python -m sim.worker CONFIG_JSON FIRST_INDEX`, talking over its stdin/stdout in a byte protocol
-(no pickle): requests are b"R" (reset), b"Q" + int64 seed (reset re-seeded), b"S" + float32 actions, b"C"
-(close); replies are b"O" + the raw bytes of its step records, or b"E" + length + a traceback. A worker that
-dies makes the parent raise.
+(no pickle): requests are b"R" (reset), b"Q" + int64 seed (reset re-seeded), b"S" + float32 actions, b"A" + one
+byte per env (1: it steps) + float32 actions, b"C" (close); replies are b"O" + the raw bytes of its step records,
+or b"E" + length + a traceback. A worker that dies makes the parent raise.
 """
 
 import dataclasses
@@ -69,9 +69,12 @@ def serve(cfg: EnvConfig, first_index: int, requests: IO[bytes], replies: IO[byt
             elif command == b"Q":
                 (seed,) = struct.unpack("<q", read_exact(requests, 8))
                 records = env.reset_records(seed)
-            elif command == b"S":
+            elif command in (b"S", b"A"):
+                active = None
+                if command == b"A":
+                    active = np.frombuffer(read_exact(requests, cfg.num_envs), np.uint8).astype(bool)
                 actions = np.frombuffer(read_exact(requests, action_bytes), np.float32)
-                records = env.step_records(actions.reshape(cfg.num_envs, env.action_dim))
+                records = env.step_records(actions.reshape(cfg.num_envs, env.action_dim), active)
             else:
                 raise ValueError(f"unknown worker command {command!r}")
             replies.write(b"O" + records.tobytes())
@@ -151,10 +154,15 @@ class WorkerVecEnv(VecEnvAttributes):
         request = b"R" if seed is None else b"Q" + struct.pack("<q", seed)
         return split_records(self._request([request] * len(self.workers)))[0]
 
-    def step(self, actions):
-        actions = self.check_actions(actions)
-        bounds = np.cumsum([0] + self.sizes)
-        return split_records(self._request([b"S" + actions[a:b].tobytes() for a, b in itertools.pairwise(bounds)]))
+    def step(self, actions, active=None):
+        """As InProcessVecEnv.step; with `active`, each worker steps only its active envs."""
+        actions, mask = self.check_actions(actions), self.check_active(active)
+        bounds = list(itertools.pairwise(np.cumsum([0] + self.sizes)))
+        if mask is None:
+            payloads = [b"S" + actions[a:b].tobytes() for a, b in bounds]
+        else:
+            payloads = [b"A" + mask[a:b].astype(np.uint8).tobytes() + actions[a:b].tobytes() for a, b in bounds]
+        return split_records(self._request(payloads))
 
     def close(self) -> None:
         for worker in self.workers:

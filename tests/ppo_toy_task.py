@@ -55,17 +55,20 @@ class PointReachVecEnv:
         self._reset_envs(np.ones(self.num_envs, dtype=bool))
         return self._observation()
 
-    def step(self, actions: np.ndarray):
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None):
+        """As the vec env API: with `active`, the other envs hold their state and report done False."""
         if actions.shape != (self.num_envs, self.action_dim):
             raise ValueError(f"actions must be {(self.num_envs, self.action_dim)}, got {actions.shape}")
-        self.position = np.clip(self.position + 0.1 * np.clip(actions, -1, 1), -1, 1)
+        moving = np.ones(self.num_envs, dtype=bool) if active is None else active
+        step = np.where(moving[:, None], 0.1 * np.clip(actions, -1, 1), 0.0)
+        self.position = np.clip(self.position + step, -1, 1)
         distance = np.linalg.norm(self.position - self.goal, axis=1)
-        reward = (-distance).astype(np.float32)
-        self.streak = np.where(distance < 0.1, self.streak + 1, 0)
+        reward = np.where(moving, -distance, 0.0).astype(np.float32)
+        self.streak = np.where(moving, np.where(distance < 0.1, self.streak + 1, 0), self.streak)
         self.succeeded |= self.streak >= 5
-        self.length += 1
+        self.length += moving
         self.episode_return += reward
-        done = self.length >= self.max_episode_length
+        done = (self.length >= self.max_episode_length) & moving
         info = {
             "success": self.succeeded.copy(),
             "timeout": done.copy(),

@@ -32,3 +32,17 @@ def test_each_env_finishes_its_quota_of_episodes(reach):
     assert (still.num_episodes, still.env_steps, still.mean_length, still.success_rate) == (4, 800, 200.0, 0.0)
     with pytest.raises(ValueError, match="num_episodes must be positive"):
         evaluate(env, lambda obs: np.zeros((2, env.action_dim), np.float32), 0)
+
+
+def test_an_env_that_finished_its_quota_steps_no_more(vec_env):
+    """Episodes ending at success: the evaluation simulates each counted episode's steps, not N times the
+    longest one's."""
+    env = vec_env(task="FrankaReach", num_envs=2, image_size=0, seed=0, end_on_success=True)
+    expert = make_expert(env)
+    try:
+        # The expert acts in env 0 (done at its success), env 1 stands still for its full 200 steps.
+        result = evaluate(env, lambda obs: expert.act(obs) * np.array([[1.0], [0.0]], np.float32), 2)
+    finally:
+        expert.close()
+    assert result.success_rate == 0.5 and result.mean_length < 200
+    assert result.env_steps == round(2 * result.mean_length) < 2 * 200

@@ -60,3 +60,39 @@ def test_crashed_worker_raises_a_clear_error(vec_env):
 def test_worker_count_is_checked():
     with pytest.raises(ValueError, match="num_workers"):
         make_vec_env(EnvConfig(task="FrankaReach", num_envs=2, image_size=0), num_workers=3)
+
+
+@pytest.mark.parametrize("num_workers", [1, 2])
+def test_envs_outside_the_active_mask_hold_their_state(vec_env, num_workers):
+    """A paused env is not stepped, its rows are zeros and not done, and it resumes where it stopped: its k-th
+    active step gives what the k-th step of an env never paused gives."""
+    steps, n = 12, 3
+    config = dict(task="FrankaReach", num_envs=n, image_size=16, seed=5)
+    actions = np.random.default_rng(2).uniform(-1, 1, (steps, n, 9)).astype(np.float32)
+    masks = np.random.default_rng(3).random((steps, n)) < 0.5
+    masks[0] = True  # every env steps at least once
+    masked, plain = vec_env(num_workers=num_workers, **config), vec_env(**config)
+    masked.reset()
+    plain.reset()
+    active_rows: list[list[np.ndarray]] = [[] for _ in range(n)]
+    for t in range(steps):
+        obs, reward, done, _ = masked.step(actions[t], masks[t])
+        paused = ~masks[t]
+        assert not done[paused].any() and not reward[paused].any() and not obs.image[paused].any()
+        for i in np.flatnonzero(masks[t]):
+            active_rows[i].append(obs.state[i])
+    # The plain env's k-th step gives env i the action of env i's k-th active step.
+    own_actions = [actions[np.flatnonzero(masks[:, i]), i] for i in range(n)]
+    for k in range(max(len(a) for a in own_actions)):
+        step_actions = np.stack([a[min(k, len(a) - 1)] for a in own_actions])
+        obs, _, _, _ = plain.step(step_actions)
+        for i in range(n):
+            if k < len(active_rows[i]):
+                np.testing.assert_array_equal(active_rows[i][k], obs.state[i])
+
+
+def test_the_active_mask_is_checked(vec_env):
+    env = vec_env(task="FrankaReach", num_envs=2, image_size=0)
+    env.reset()
+    with pytest.raises(ValueError, match="active must be a \\(2,\\) bool mask"):
+        env.step(np.zeros((2, 9), np.float32), np.ones(3, bool))

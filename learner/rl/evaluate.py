@@ -28,7 +28,7 @@ class EvalResult:
     mean_length: float
     """Mean episode length in env steps."""
     env_steps: int
-    """Env steps the evaluation took (all envs)."""
+    """Env steps the evaluation simulated (the counted episodes' steps: an env that finished its quota stops)."""
 
 
 def evaluate(
@@ -56,8 +56,9 @@ def evaluate(
         actions = policy(obs, active) if pass_active else policy(obs)
         if pass_active:
             actions = np.where(active[:, None], actions, 0.0)
-        obs, _reward, done, info = env.step(np.clip(actions, -1.0, 1.0).astype(np.float32))
-        env_steps += env.num_envs
+        # Envs that finished their quota step no more: their later episodes would not count.
+        obs, _reward, done, info = env.step(np.clip(actions, -1.0, 1.0).astype(np.float32), active=active)
+        env_steps += int(active.sum())
         for i in np.flatnonzero(done & (finished < quota)):
             successes.append(bool(info["episode_success"][i]))
             returns.append(float(info["episode_return"][i]))
