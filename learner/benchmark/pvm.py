@@ -295,16 +295,23 @@ def run_in_jobs(cfg: PVMBenchConfig, out: Path, cells: list[Cell], pending: list
     shutil.rmtree(claims, ignore_errors=True)  # the claims of a stopped invocation: their runs did not finish
     costs_dir = out / "job-costs"
     shutil.rmtree(costs_dir, ignore_errors=True)
-    os.environ["OMP_NUM_THREADS"] = "1"  # read by each job's OpenMP as it starts
     context = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked torch threads or sim state
     processes = []
-    for k in range(cfg.jobs):
-        first_task = k * len(cfg.tasks) // cfg.jobs
-        process = context.Process(
-            target=_job_main, args=(cfg, out, cells, pending, k, first_task), name=f"pvm-job-{k}", daemon=False
-        )
-        process.start()
-        processes.append(process)
+    threads = os.environ.get("OMP_NUM_THREADS")
+    os.environ["OMP_NUM_THREADS"] = "1"  # what each job's OpenMP reads as it starts; this process's is restored
+    try:
+        for k in range(cfg.jobs):
+            first_task = k * len(cfg.tasks) // cfg.jobs
+            process = context.Process(
+                target=_job_main, args=(cfg, out, cells, pending, k, first_task), name=f"pvm-job-{k}", daemon=False
+            )
+            process.start()
+            processes.append(process)
+    finally:
+        if threads is None:
+            del os.environ["OMP_NUM_THREADS"]
+        else:
+            os.environ["OMP_NUM_THREADS"] = threads
     progress = tqdm(total=len(pending), unit="run", desc=f"pvm ({cfg.jobs} jobs)", dynamic_ncols=True, mininterval=5)
     try:
         while any(p.is_alive() for p in processes):
