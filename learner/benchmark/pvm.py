@@ -535,14 +535,18 @@ def bar_chart(results: dict, cfg: PVMBenchConfig, path: Path) -> None:
         sds = [cells[(t, e, p)]["sd"] if (t, e, p) in cells else 0.0 for t in tasks]
         finite = [m for m in means if math.isfinite(m)]
         average = float(np.mean(finite)) if len(finite) == len(tasks) else np.nan
-        ax.bar(
+        heights = [*means, average]
+        bars = ax.bar(
             x + (k - (len(cols) - 1) / 2) * width,
-            [*means, average],
+            heights,
             width,
             yerr=[*sds, 0.0],
             capsize=2,
             label=f"{e} {p}",
         )
+        # Each figure written on its bar: a measured 0 has no bar to see, and it differs from a run not made yet.
+        labels = [f"{100 * h:.0f}" if math.isfinite(h) else "" for h in heights]
+        ax.bar_label(bars, labels=labels, fontsize=6, padding=1)
     ax.set_xticks(x, [*tasks, "average"], rotation=30, ha="right", fontsize=8)
     ax.set_ylabel("success rate (best checkpoint)")
     ax.set_ylim(0, 1.05)
