@@ -24,6 +24,7 @@ import math
 import multiprocessing
 import os
 import shutil
+import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -350,6 +351,7 @@ def _job_main(cfg: PVMBenchConfig, out: Path, cells: list[Cell], pending: list[C
 
     def log(line: str) -> None:
         tqdm.write(f"[job {index}] {line}")
+        sys.stdout.flush()  # a job's stdout is block-buffered when it goes to a file: its lines come as they happen
 
     costs = run_cells(cfg, out, cells, pending, log, claim=claim, first_task=first_task)
     path = out / "job-costs" / f"job{index}.json"
