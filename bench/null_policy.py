@@ -14,6 +14,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -55,7 +56,7 @@ def main() -> None:
         row["seconds"] = round(time.perf_counter() - started, 1)
         print(f"{task}: zero actions succeed in {row['success']:.2f} of {row['episodes']} episodes", flush=True)
         rows.append(row)
-    print(json.dumps({"cpu": cpu_description(), "evaluation": settings.__dict__, "tasks": rows}))
+    print(json.dumps({"cpu": cpu_description(), "evaluation": asdict(settings), "tasks": rows}))
 
 
 if __name__ == "__main__":

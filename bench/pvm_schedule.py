@@ -54,9 +54,8 @@ def main() -> None:
     parser.add_argument("--coarse-every", type=int, default=4000, help="BC steps between the coarse checkpoints")
     args = parser.parse_args()
     runs = json.loads((args.results / "results.json").read_text())["runs"]
-    finer = [
-        r for r in runs if any(c["step"] % args.coarse_every for c in r["curve"])
-    ]  # the coarse ones: nothing to compare
+    # Runs evaluated on the coarse schedule itself have nothing to compare.
+    finer = [r for r in runs if any(c["step"] % args.coarse_every for c in r["curve"])]
     rows = [compare(r, args.coarse_every) for r in finer]
     for r in rows:
         print(

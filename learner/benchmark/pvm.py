@@ -145,8 +145,9 @@ class Cell:
     pooling: str
     seed: int
 
-    def path(self, out: Path) -> Path:
-        return out / "cells" / self.task / self.encoder / self.pooling / f"seed{self.seed}.json"
+    def path(self, out: Path, folder: str = "cells", suffix: str = ".json") -> Path:
+        """The run's result file under out/cells (or its file of another kind under out/<folder>)."""
+        return out / folder / self.task / self.encoder / self.pooling / f"seed{self.seed}{suffix}"
 
 
 class Costs:
@@ -341,7 +342,7 @@ def _job_main(cfg: PVMBenchConfig, out: Path, cells: list[Cell], pending: list[C
     torch.set_num_threads(1)
 
     def claim(cell: Cell) -> bool:
-        path = out / "claims" / cell.task / cell.encoder / cell.pooling / f"seed{cell.seed}"
+        path = cell.path(out, "claims", suffix="")
         path.parent.mkdir(parents=True, exist_ok=True)
         try:
             os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
@@ -434,9 +435,7 @@ def run_cell(
     path = cell.path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
     save_file({k: v.contiguous() for k, v in policy.state_dict().items()}, str(path.with_suffix(".safetensors")))
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    tmp.replace(path)  # the result last: a run with a result file has its policy beside it
+    _replace(path, lambda tmp: tmp.write_text(json.dumps(result, indent=1)))  # the result last: its policy is beside it
     log(
         f"[pvm] {name}: best success {result['best_success']:.2f} at step {result['best_step']} "
         f"(95% CI {best['ci95'][0]:.2f}-{best['ci95'][1]:.2f}), BC {trained['train_seconds']:.0f} s, "
