@@ -13,6 +13,7 @@ import time
 
 import torch
 
+from bench.machine import cpu_description
 from bench.mae_speed import train_step_seconds
 from learner.vision.mae import MAEConfig
 from learner.vision.preprocess import normalize
@@ -75,6 +76,8 @@ def main() -> None:
                 "encoder": args.encoder,
                 "batch": args.batch,
                 "threads": args.threads,
+                "cpu": cpu_description(),
+                "torch": torch.__version__,
                 "mae": {"images_per_s": round(args.batch / mae_s, 1), "step_s": round(mae_s, 3)},
                 "slotmim": {
                     "images_per_s": round(args.batch / slot["step"], 1),

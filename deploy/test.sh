@@ -15,4 +15,7 @@ echo "[test] ruff check, ruff format --check, mypy"
 "$venv/bin/ruff" format --check --quiet .
 "$venv/bin/mypy"
 # pytest exits 5 when it collects nothing: that is a failure here, as any non-zero code is.
-exec "$venv/bin/python" -m pytest "$@"
+# Two pytest-xdist workers, each with its own ROS domain (tests/conftest.py), a test file per worker at a time (its
+# module fixtures are made once): the suite waits on node processes and DDS for about half its wall time.
+# PRECONTROL_TEST_WORKERS=0 runs it in one process.
+exec "$venv/bin/python" -m pytest -n "${PRECONTROL_TEST_WORKERS:-2}" --dist loadfile "$@"

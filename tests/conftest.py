@@ -1,5 +1,5 @@
-"""Test-session environment (ROS 2 discovery stays on this machine, in a domain of its own) and the vec_env
-fixture."""
+"""Test-session environment (ROS 2 discovery stays on this machine, in a domain of its own, one per pytest-xdist
+worker, so that the two workers' nodes never meet) and the vec_env fixture."""
 
 import os
 import random
@@ -9,7 +9,9 @@ import pytest
 from deploy.config import FASTDDS_PROFILE
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 101)))
+_domain = int(os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 90))))
+if _worker := os.environ.get("PYTEST_XDIST_WORKER"):  # "gw0", "gw1", ... under pytest -n: a domain per worker
+    os.environ["ROS_DOMAIN_ID"] = str((_domain + 1 + int(_worker[2:])) % 102)
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(FASTDDS_PROFILE))
 

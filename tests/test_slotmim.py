@@ -218,3 +218,13 @@ def test_training_on_sim_frames_lowers_the_loss_and_the_encoder_loads(tmp_path):
     ours = load_encoder(run / "encoder.safetensors", precision="fp32").encode(frames)
     ref = load_encoder(run / "checkpoint.safetensors", config=vit.config, precision="fp32").encode(frames)
     assert np.linalg.norm(ours - ref) < 1e-2 * np.linalg.norm(ref)  # fp16 export vs fp32 weights
+
+    # objectness on held-out simulator frames with their segmentation masks, beside the untrained model
+    from learner.vision.objectness import main as objectness
+
+    objectness([str(run), "--tasks", "FrankaPick", "--frames", "3"])
+    scored = json.loads((run / "objectness.json").read_text())
+    assert scored["frames"] == 3 and scored["objects_per_frame"] >= 1
+    for which in ("trained", "untrained"):
+        assert 0 < scored[which]["jaccard"] <= 1 and 1 <= scored[which]["active_slots"] <= 16
+    assert Image.open(run / "objectness.png").size == (3 * (3 * 64 + 4), 3 * 3 * 66)  # image | objects | prototypes
