@@ -37,7 +37,8 @@ class SimNodeConfig:
 @dataclass
 class EncoderNodeConfig:
     encoder: str = "default"
-    """"default" (the shipped MAE encoder), "random", or a checkpoint path (learner.vision.encoder.load_encoder)"""
+    """"default" (the shipped MAE encoder), "slotmim" (the shipped SlotMIM), "random", or a checkpoint path
+    (learner.vision.encoder.load_encoder)"""
     sim_namespaces: list[str] = field(default_factory=list)
     """sim namespaces to serve; [] = this node's own namespace (relative topics)"""
     output: str = "embeddings"

@@ -12,7 +12,7 @@ from safetensors.torch import load_file
 
 from learner.vision.encoder import load_encoder
 from learner.vision.image_data import SimFrames, write_images
-from learner.vision.loading import load_vit
+from learner.vision.loading import PRETRAINED_DIR, SHIPPED, load_vit
 from learner.vision.preprocess import normalize
 from learner.vision.pretrain import PretrainConfig, load_checkpoint, lr_at, main, param_groups, to_images
 from learner.vision.slotmim import (
@@ -228,3 +228,17 @@ def test_training_on_sim_frames_lowers_the_loss_and_the_encoder_loads(tmp_path):
     for which in ("trained", "untrained"):
         assert 0 < scored[which]["jaccard"] <= 1 and 1 <= scored[which]["active_slots"] <= 16
     assert Image.open(run / "objectness.png").size == (3 * (3 * 64 + 4), 3 * 3 * 66)  # image | objects | prototypes
+
+
+def test_shipped_slotmim_encoder_loads_by_name_and_differs_from_the_mae():
+    manifest = json.loads((PRETRAINED_DIR / "slotmim.json").read_text())
+    weights = PRETRAINED_DIR / SHIPPED["slotmim"]
+    assert manifest["method"] == "slotmim" and manifest["weights_dtype"] == "fp16"
+    assert weights.stat().st_size <= 25 * 2**20
+    assert all(t.dtype == torch.float16 for t in load_file(str(weights)).values())
+    slotmim = load_encoder("slotmim", precision="fp32")
+    assert slotmim.vit.config.to_dict() == manifest["vit_config"]
+    frames = np.stack(list(SimFrames("FrankaReach", num_frames=4, image_size=64, seed=5)))
+    ours, mae = slotmim.encode(frames), load_encoder("default", precision="fp32").encode(frames)
+    assert ours.shape == mae.shape == (4, manifest["vit_config"]["embed_dim"]) and np.isfinite(ours).all()
+    assert np.abs(ours - mae).mean() > 0.1 * np.abs(mae).mean()  # a different network, not the MAE again

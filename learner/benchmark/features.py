@@ -53,7 +53,7 @@ def encoder_name(source: str) -> str:
 
 
 def load_named_encoder(source: str, precision: str = "auto") -> NamedEncoder:
-    """source: a load_encoder source ("default", "random", a named external model, or a checkpoint path)."""
+    """source: a load_encoder source ("default", "slotmim", "random", a named external model, or a checkpoint path)."""
     vit = load_vit(source)
     sha256 = encoder_hash(vit)  # of the fp32 weights, before FrozenEncoder casts them
     return NamedEncoder(encoder_name(source), FrozenEncoder(vit, precision=precision), sha256)

@@ -69,7 +69,8 @@ class PVMBenchConfig:
     tasks: tuple[str, ...] = TASKS
     """Tasks (rows): precontrol's (sim.TASKS) or Meta-World's (metaworld/<task>, e.g. metaworld/drawer-open-v3)."""
     encoders: tuple[str, ...] = ("default", "random")
-    """load_encoder sources: "default" (the shipped MAE), "random", "dinov2-vits14", or a checkpoint path."""
+    """load_encoder sources: "default" (the shipped MAE), "slotmim" (the shipped SlotMIM), "random", "dinov2-vits14",
+    or a checkpoint path."""
     poolings: tuple[str, ...] = ("map", "cls")
     """Of learner.vision.pooling.POOLINGS: map, cls, mean."""
     seeds: tuple[int, ...] = (0, 1, 2)

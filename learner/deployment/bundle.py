@@ -47,7 +47,7 @@ from learner.rl.actor_critic import ActorCritic, ActorCriticSpec
 from learner.rl.checkpoint import checkpoint_paths, latest_checkpoint, load_policy, run_settings
 from learner.rl.config import TOKEN_POOLINGS
 from learner.vision.encoder import FrozenEncoder
-from learner.vision.loading import PRETRAINED_DIR, config_from_dict, load_vit
+from learner.vision.loading import checkpoint_file, config_from_dict, load_vit
 from learner.vision.preprocess import IMAGENET_MEAN, IMAGENET_STD, crop_resize_uint8
 from learner.vision.runtime_choice import fastest_single_frame_encoder
 from learner.vision.vit import POOLS, VisionTransformer
@@ -148,9 +148,7 @@ def image_preprocessing(image_size: int) -> dict:
 def encoder_entry(vit: VisionTransformer, source: str, output: str) -> dict:
     """bundle.json's encoder entry: architecture, source (with its file's sha256 where the source is one file:
     not "random" nor a named external model) and what the policy reads from it (`output`)."""
-    source_file = (
-        None if source == "random" else PRETRAINED_DIR / "encoder.safetensors" if source == "default" else Path(source)
-    )
+    source_file = None if source == "random" else checkpoint_file(source)
     return {
         "file": ENCODER_WEIGHTS,
         "vit_config": asdict(vit.config),
@@ -237,7 +235,7 @@ def export_bc_bundle(cell_json: str | Path, out_dir: str | Path, encoder_source:
     """Write a bundle of a finished benchmark run (learner.benchmark.pvm.run_cell's cells/<task>/<encoder>/
     <pooling>/seed<k>.json and the BCPolicy state dict beside it, seed<k>.safetensors) into `out_dir`.
 
-    The encoder is loaded from the cell's encoder name ("default", "random", a named external model) or from
+    The encoder is loaded from the cell's encoder name ("default", "slotmim", "random", a named external model) or from
     `encoder_source` (a checkpoint path: a checkpoint encoder's table name is only its file stem), and must be
     the one the run trained on: its learner.benchmark.features.encoder_hash must equal the cell's
     encoder_sha256 (of its fp32 weights).

@@ -71,7 +71,7 @@ class RunSettings:
 
     task: str
     encoder: str
-    """learner.vision.encoder.load_encoder source ("default", "random" or a path)."""
+    """learner.vision.encoder.load_encoder source ("default", "slotmim", "random" or a path)."""
     seed: int
     config: dict
     """The one-process trainer's train_config or the graph learner node's learner_config."""

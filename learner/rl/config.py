@@ -44,7 +44,7 @@ class PolicySetup:
     obs_kind: str = "pixels"
     """"pixels" (wrist camera -> frozen encoder embedding, plus proprio) or "oracle" (the state vector)."""
     encoder: str = "default"
-    """Frozen encoder for obs_kind "pixels": "default" (the shipped MAE), "random", or a checkpoint path
+    """Frozen encoder for obs_kind "pixels": "default" (the shipped MAE), "slotmim", "random", or a checkpoint path
     (learner.vision.encoder.load_encoder)."""
     init_std: float = 1.0
     """Initial standard deviation of the Gaussian policy's actions, which lie in [-1, 1] (MVP: 1.0)."""

@@ -1,9 +1,9 @@
 """Frozen visual encoders for the policy: uint8 camera images in, embeddings (before the final norm) out: the CLS
 token or the patch tokens' mean, as the ViT's configuration says (ViTConfig.pool).
 
-load_encoder("default") is the MAE checkpoint shipped in learner/vision/pretrained/; "random" is the same architecture
-with a fixed-seed random init (MVP's control baseline); a path loads an MVP checkpoint (.pth, key 'model') or a
-safetensors ViT state dict in the same timm layout.
+load_encoder("default") is the MAE checkpoint shipped in learner/vision/pretrained/, load_encoder("slotmim") the
+SlotMIM one beside it; "random" is the same architecture with a fixed-seed random init (MVP's control baseline); a
+path loads an MVP checkpoint (.pth, key 'model') or a safetensors ViT state dict in the same timm layout.
 """
 
 import warnings
@@ -172,7 +172,8 @@ def load_encoder(
     device: str | torch.device | None = None,
     runtime: str = "torch",
 ) -> FrozenEncoder:
-    """ "default" (the shipped MAE encoder), "random" (fixed-seed init of config, default DEFAULT_CONFIG) or a
-    checkpoint path. config: a name in VIT_CONFIGS or a ViTConfig, for checkpoints without a side-car JSON.
+    """ "default" (the shipped MAE encoder), "slotmim" (the shipped SlotMIM encoder; loading.SHIPPED), "random"
+    (fixed-seed init of config, default DEFAULT_CONFIG) or a checkpoint path. config: a name in VIT_CONFIGS or a
+    ViTConfig, for checkpoints without a side-car JSON.
     precision, device, runtime: as FrozenEncoder."""
     return FrozenEncoder(load_vit(source, config), precision=precision, device=device, runtime=runtime)

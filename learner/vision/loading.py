@@ -19,6 +19,15 @@ DEFAULT_CONFIG = "vit_tiny_d6_patch8_64"
 
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 
+SHIPPED = {"default": "encoder.safetensors", "slotmim": "slotmim.safetensors"}
+"""The encoders shipped in PRETRAINED_DIR, by name: "default" is the MAE (encoder.json), "slotmim" the SlotMIM
+(slotmim.json); each manifest beside its weights holds the architecture, data, command and figures."""
+
+
+def checkpoint_file(source: str | Path) -> Path:
+    """A shipped encoder's weights file by its name (SHIPPED), else the source as a path."""
+    return PRETRAINED_DIR / SHIPPED[source] if isinstance(source, str) and source in SHIPPED else Path(source)
+
 
 RANDOM_SEED = 0
 """Seed of the "random" encoder, so that every run's random baseline is the same network."""
@@ -160,7 +169,7 @@ def load_vit(source: str | Path = "default", config: str | ViTConfig | None = No
             if config is None
             else (VIT_CONFIGS[config] if isinstance(config, str) else config)
         )
-    path = PRETRAINED_DIR / "encoder.safetensors" if source == "default" else Path(source)
+    path = checkpoint_file(source)
     state = read_state_dict(path)
     vit = VisionTransformer(resolve_config(state, path, config))
     check_state_shapes(vit, state, str(path))
