@@ -97,7 +97,7 @@ def test_schedule_and_crops():
 
 def test_pretrain_checkpoints_resume_and_export(tmp_path):
     write_gradient_images(tmp_path / "data", 24)
-    args = [*TINY_ARGS, "--data", str(tmp_path / "data"), "--out", str(tmp_path / "run"), "--epochs", "4"]
+    args = [*TINY_ARGS, "--data", str(tmp_path / "data"), "--out", str(tmp_path / "run"), "--epochs", "3.4"]
     args += ["--batch-size", "8", "--holdout", "4", "--checkpoint-every", "5", "--bank-size", "72"]
     main(args + ["--max-minutes", "1e-9"])  # stops at once, after one checkpoint
     run = tmp_path / "run"
@@ -106,7 +106,7 @@ def test_pretrain_checkpoints_resume_and_export(tmp_path):
         main(args)
     main(args + ["--resume"])
     meta = json.loads((run / "checkpoint.json").read_text())
-    assert meta["step"] == 4 * (44 // 8)
+    assert meta["step"] == 17  # 3.4 epochs of 44 // 8 steps: a fraction of an epoch (equal budgets on other data)
     manifest = json.loads((run / "encoder.json").read_text())
     assert manifest["finished"] and manifest["data"]["images_per_source"] == {"a": 24, "b": 24}
     assert manifest["vit_config"]["patch_size"] == 16 and manifest["steps"] == meta["step"]

@@ -62,8 +62,9 @@ class PretrainConfig:
     """Run directory: checkpoints, metrics, figures, the encoder export."""
     bank_size: int = 96
     """Images are kept in memory as squares of this side; random crops are taken from them."""
-    epochs: int = 20
-    """Passes over the training images; fixes the length of the lr schedule."""
+    epochs: float = 20.0
+    """Passes over the training images; fixes the length of the lr schedule. A fraction is allowed, so that runs
+    on data sets of different sizes can be given one step budget (steps = images // batch_size * epochs)."""
     batch_size: int = 128
     """Images per optimiser step."""
     base_lr: float = 1.5e-4
@@ -318,7 +319,7 @@ def train(cfg: PretrainConfig, resume: bool = False, command: str = "") -> Path:
     steps_per_epoch = len(train_idx) // cfg.batch_size
     if steps_per_epoch == 0:
         raise ValueError(f"{len(train_idx)} training images are fewer than one batch of {cfg.batch_size}")
-    total_steps = steps_per_epoch * cfg.epochs
+    total_steps = max(1, round(steps_per_epoch * cfg.epochs))
 
     torch.manual_seed(cfg.seed)
     slotmim = cfg.method == "slotmim"

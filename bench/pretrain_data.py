@@ -1,0 +1,176 @@
+"""What the pre-training data does: MAE and SlotMIM, each at one step budget, on simulator frames only, on real
+photos only and on the mix the shipped encoders used, then every model scored by the FrankaReach probe and (the
+SlotMIM ones) by objectness.
+
+    python -m bench.pretrain_data [--images data/images] [--out runs/pretrain-data] [--steps 200] [--threads 2]
+
+Resumable: a finished run is kept, a cut-off one is resumed, so the command can simply be run again. A data set is a
+folder of symlinks to data/images' source subfolders (deploy/gather_images.sh fills them), and each run's epochs
+are chosen so that its schedule is exactly --steps long whatever the data set's size. Writes table.md and
+results.json into --out and prints one JSON line. Behaviour cloning on the exported encoders is
+precontrol-bench-pvm --encoders OUT/<method>-<data>/encoder.safetensors.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from bench.machine import cpu_description
+from learner.vision.image_data import ImageFolder
+
+SIM_SOURCE = "sim"
+"""The subfolder of data/images that holds the simulator frames; every other subfolder is a real photo source."""
+
+METHOD_FLAGS = {
+    "mae": ["--method", "mae", "--base-lr", "1e-3"],
+    "slotmim": ["--method", "slotmim"],
+}
+"""The shipped encoders' settings apart from their length (learner/vision/pretrained/*.json, "command")."""
+
+WARMUP_FRACTION = 0.05
+"""lr warm-up as a fraction of the run: the shipped SlotMIM's 1 of 20 epochs."""
+
+
+def data_sets(images: Path, out: Path) -> dict[str, list[Path]]:
+    """The three data sets as lists of source folders, and a symlink folder for each under out/data."""
+    sources = sorted(p for p in images.iterdir() if p.is_dir())
+    if not any(p.name == SIM_SOURCE for p in sources) or len(sources) < 2:
+        raise FileNotFoundError(
+            f"{images} needs a {SIM_SOURCE}/ subfolder and real photo ones: run deploy/gather_images.sh"
+        )
+    sets = {
+        "sim": [p for p in sources if p.name == SIM_SOURCE],
+        "real": [p for p in sources if p.name != SIM_SOURCE],
+        "mix": sources,
+    }
+    for name, folders in sets.items():
+        folder = out / "data" / name
+        folder.mkdir(parents=True, exist_ok=True)
+        for source in folders:
+            link = folder / source.name
+            if not link.exists():
+                link.symlink_to(source.resolve(), target_is_directory=True)
+    return sets
+
+
+def epochs_for(folders: list[Path], steps: int, batch: int, holdout: int) -> float:
+    """Epochs whose schedule is `steps` long on these folders (learner.vision.pretrain's steps_per_epoch)."""
+    n = sum(len(ImageFolder(f).paths()) for f in folders)
+    per_epoch = (n - holdout) // batch
+    if per_epoch < 1:
+        raise ValueError(f"{n} images in {[str(f) for f in folders]} are fewer than one batch of {batch}")
+    return steps / per_epoch
+
+
+def pretrain(run: Path, data: Path, method: str, epochs: float, threads: int) -> float:
+    """Runs (or resumes, or skips when finished) one pre-training; returns its training seconds."""
+    manifest = run / "encoder.json"
+    if manifest.exists() and json.loads(manifest.read_text()).get("finished"):
+        return json.loads(manifest.read_text())["training_time_s"]
+    cmd = [sys.executable, "-m", "learner.vision.pretrain", "--resume", "--out", str(run), "--threads", str(threads)]
+    if not (run / "checkpoint.json").exists():
+        cmd = [sys.executable, "-m", "learner.vision.pretrain", "--data", str(data), "--out", str(run)]
+        cmd += METHOD_FLAGS[method] + [
+            "--epochs",
+            f"{epochs:.6f}",
+            "--warmup-epochs",
+            f"{epochs * WARMUP_FRACTION:.6f}",
+        ]
+        cmd += ["--threads", str(threads), "--checkpoint-every", "50"]
+    print(f"[pretrain_data] {' '.join(cmd)}", flush=True)
+    subprocess.run(cmd, check=True)
+    return json.loads(manifest.read_text())["training_time_s"]
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--images", type=Path, default=Path("data/images"))
+    parser.add_argument("--out", type=Path, default=Path("runs/pretrain-data"))
+    parser.add_argument("--steps", type=int, default=200, help="every run's step budget (batch 128)")
+    parser.add_argument("--methods", default="mae,slotmim")
+    parser.add_argument("--data", default="sim,real,mix")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--frames", type=Path, default=Path("runs/probe/frames_reach_800.npz"), help="probe frames")
+    args = parser.parse_args(argv)
+
+    sets = data_sets(args.images, args.out)
+    runs: dict[str, dict] = {}
+    for method in args.methods.split(","):
+        for name in args.data.split(","):
+            run = args.out / f"{method}-{name}"
+            epochs = epochs_for(sets[name], args.steps, batch=128, holdout=16)
+            seconds = pretrain(run, args.out / "data" / name, method, epochs, args.threads)
+            manifest = json.loads((run / "encoder.json").read_text())
+            runs[run.name] = {
+                "method": method,
+                "data": name,
+                "images": manifest["data"]["images_per_source"],
+                "steps": manifest["steps"],
+                "epochs": round(manifest["epochs"], 3),
+                "training_time_s": round(seconds),
+                "final_holdout_loss": manifest["final_holdout_loss"],
+            }
+
+    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+    encoders = [str(args.out / r / "encoder.safetensors") for r in runs]
+    probe_out = args.out / "probe"
+    started = time.perf_counter()
+    probe = [sys.executable, "-m", "learner.benchmark.probe", "--encoders", ",".join(["random", *encoders])]
+    subprocess.run(probe + ["--frames", str(args.frames), "--out", str(probe_out)], check=True, env=env)
+    probe_seconds = time.perf_counter() - started
+    scores = json.loads((probe_out / "probe.json").read_text())["results"]
+    for name, entry in runs.items():
+        entry["probe_r2"] = {t: scores[str(args.out / name / "encoder.safetensors")][t]["r2"] for t in scores["random"]}
+        if entry["method"] == "slotmim":
+            cmd = [sys.executable, "-m", "learner.vision.objectness", str(args.out / name)]
+            subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL)
+            objectness = json.loads((args.out / name / "objectness.json").read_text())
+            entry["objectness"] = {k: objectness[k] for k in ("trained", "untrained", "frames")}
+
+    result = {
+        "bench": "pretrain_data",
+        "steps": args.steps,
+        "runs": runs,
+        "random_probe_r2": {t: v["r2"] for t, v in scores["random"].items()},
+        "probe_seconds": round(probe_seconds),
+        "machine": cpu_description(),
+        "command": "python -m bench.pretrain_data " + " ".join(argv if argv is not None else sys.argv[1:]),
+    }
+    (args.out / "results.json").write_text(json.dumps(result, indent=1))
+    (args.out / "table.md").write_text(table(result))
+    print(json.dumps(result))
+
+
+def table(result: dict) -> str:
+    """Markdown: one row per run, probe R² per target, objectness, wall time."""
+    lines = [
+        f"Every run {result['steps']} steps of batch 128; probe: FrankaReach ridge test R²; objectness: "
+        "best-prototype Jaccard and active slots per frame on held-out labelled simulator frames.",
+        "",
+        "| method | data | images | epochs | R² goal | R² goal-hand | R² hand | Jaccard | active slots | minutes |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for entry in result["runs"].values():
+        r2 = entry["probe_r2"]
+        obj = entry.get("objectness", {}).get("trained", {})
+        jac = f"{obj['jaccard']:.3f}" if obj else "-"
+        slots = f"{obj['active_slots']:.1f}" if obj else "-"
+        lines.append(
+            f"| {entry['method']} | {entry['data']} | {sum(entry['images'].values())} | {entry['epochs']} | "
+            f"{r2['goal']:.3f} | {r2['goal_minus_hand']:.3f} | {r2['hand']:.3f} | {jac} | {slots} | "
+            f"{entry['training_time_s'] / 60:.1f} |"
+        )
+    rnd = result["random_probe_r2"]
+    lines.append(
+        f"| random init | - | - | - | {rnd['goal']:.3f} | {rnd['goal_minus_hand']:.3f} | {rnd['hand']:.3f} "
+        "| - | - | - |"
+    )
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()
