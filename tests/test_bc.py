@@ -10,7 +10,14 @@ import torch
 from learner.benchmark.bc import BCConfig, BCData, BCPolicy, PolicyShape, history_index, train_bc
 from learner.benchmark.closed_loop import ClosedLoopEvaluator, EvalSettings, wilson_interval
 from learner.benchmark.demos import DemoSpec, ensure_demos, load_demos
-from learner.benchmark.features import NamedEncoder, bag_digest, cached_tokens, encoder_hash, load_named_encoder
+from learner.benchmark.features import (
+    NamedEncoder,
+    bag_digest,
+    cached_tokens,
+    encoder_hash,
+    encoder_name,
+    load_named_encoder,
+)
 from learner.rl.evaluate import evaluate
 from learner.vision.pooling import AttentivePooling, TokenPooling
 from sim import EnvConfig, make_vec_env
@@ -225,6 +232,13 @@ def test_presets_set_the_protocol_and_flags_still_win():
     # Runs stored before these settings existed still count: the defaults leave the protocol as it was.
     default = PVMBenchConfig().protocol()
     assert "render_size" not in default and "history" not in default["bc"]
+
+
+def test_encoder_names_tell_pretraining_runs_apart():
+    assert encoder_name("slotmim") == "slotmim"
+    assert encoder_name("weights/vc1_tiny.pth") == "vc1_tiny"
+    assert encoder_name("runs/pretrain-data/mae-sim/encoder.safetensors") == "mae-sim"
+    assert encoder_name("runs/pretrain-data/slotmim-real/checkpoint.safetensors") == "slotmim-real"
 
 
 def test_wilson_interval():

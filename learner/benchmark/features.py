@@ -48,8 +48,13 @@ class NamedEncoder:
 
 
 def encoder_name(source: str) -> str:
-    """An encoder's name in tables and on disk: the load_encoder source, or a checkpoint path's file stem."""
-    return Path(source).stem if "/" in source or source.endswith((".pth", ".pt", ".safetensors")) else source
+    """An encoder's name in tables and on disk: the load_encoder source, or a checkpoint path's file stem; for a
+    pre-training run's export (RUN/encoder.safetensors, RUN/checkpoint.safetensors) the run folder's name, since
+    every run names its files alike."""
+    if "/" not in source and not source.endswith((".pth", ".pt", ".safetensors")):
+        return source
+    path = Path(source)
+    return path.parent.name if path.stem in ("encoder", "checkpoint") and path.parent.name else path.stem
 
 
 def load_named_encoder(source: str, precision: str = "auto") -> NamedEncoder:
