@@ -1,6 +1,6 @@
 """What the pre-training data does: MAE and SlotMIM, each at one step budget, on simulator frames only, on real
-photos only and on the mix the shipped encoders used, then every model scored by the FrankaReach probe and (the
-SlotMIM ones) by objectness.
+photos only and on the mix the shipped encoders used, then every model (and the shipped encoders and random init
+beside them) scored by the FrankaReach probe and by objectness.
 
     python -m bench.pretrain_data [--images data/images] [--out runs/pretrain-data] [--steps 200] [--threads 2]
 
@@ -21,6 +21,7 @@ from pathlib import Path
 
 from bench.machine import cpu_description
 from learner.vision.image_data import ImageFolder
+from learner.vision.loading import PRETRAINED_DIR
 
 SIM_SOURCE = "sim"
 """The subfolder of data/images that holds the simulator frames; every other subfolder is a real photo source."""
@@ -30,6 +31,17 @@ METHOD_FLAGS = {
     "slotmim": ["--method", "slotmim"],
 }
 """The shipped encoders' settings apart from their length (learner/vision/pretrained/*.json, "command")."""
+
+REFERENCES = {
+    "shipped MAE": ("default", "encoder.json"),
+    "shipped SlotMIM": ("slotmim", "slotmim.json"),
+    "random init": ("random", ""),
+}
+"""Rows scored beside the study's runs: load_encoder source and manifest in learner/vision/pretrained/."""
+
+KMEANS_REGIONS = 6
+"""Regions per frame for the k-means objectness of every model: about as many as the shipped SlotMIM's prototypes
+make on the same frames (its active slots, docs/results/slotmim.md)."""
 
 WARMUP_FRACTION = 0.05
 """lr warm-up as a fraction of the run: the shipped SlotMIM's 1 of 20 epochs."""
@@ -108,6 +120,7 @@ def main(argv: list[str] | None = None) -> None:
             runs[run.name] = {
                 "method": method,
                 "data": name,
+                "source": str(run / "encoder.safetensors"),
                 "images": manifest["data"]["images_per_source"],
                 "steps": manifest["steps"],
                 "epochs": round(manifest["epochs"], 3),
@@ -115,17 +128,28 @@ def main(argv: list[str] | None = None) -> None:
                 "final_holdout_loss": manifest["final_holdout_loss"],
             }
 
+    for name, (source, manifest_file) in REFERENCES.items():
+        manifest = json.loads((PRETRAINED_DIR / manifest_file).read_text()) if manifest_file else {}
+        runs[name] = {
+            "method": manifest.get("method", "mae") if manifest else "-",
+            "data": "mix (shipped)" if manifest else "-",
+            "source": source,
+            "images": manifest["data"]["images_per_source"] if manifest else {},
+            "steps": manifest.get("steps", 0),
+            "training_time_s": round(manifest.get("training_time_s", 0)),
+        }
+        if "objectness" in manifest:
+            runs[name]["objectness"] = {k: manifest["objectness"][k] for k in ("trained", "untrained", "frames")}
+
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
-    encoders = [str(args.out / r / "encoder.safetensors") for r in runs]
-    probe_out = args.out / "probe"
     started = time.perf_counter()
-    probe = [sys.executable, "-m", "learner.benchmark.probe", "--encoders", ",".join(["random", *encoders])]
-    subprocess.run(probe + ["--frames", str(args.frames), "--out", str(probe_out)], check=True, env=env)
-    probe_seconds = time.perf_counter() - started
-    scores = json.loads((probe_out / "probe.json").read_text())["results"]
+    scores = probe(args.out / "probe", [entry["source"] for entry in runs.values()], args.frames, env)
     for name, entry in runs.items():
-        entry["probe_r2"] = {t: scores[str(args.out / name / "encoder.safetensors")][t]["r2"] for t in scores["random"]}
-        if entry["method"] == "slotmim":
+        entry["probe_r2"] = {t: v["r2"] for t, v in scores[entry["source"]].items()}
+        cmd = [sys.executable, "-m", "learner.vision.objectness", entry["source"], "--kmeans", str(KMEANS_REGIONS)]
+        lines = subprocess.run(cmd, check=True, env=env, capture_output=True, text=True).stdout.splitlines()
+        entry["kmeans_objectness"] = {k: json.loads(lines[-1])[k] for k in ("jaccard", "active_slots", "frames")}
+        if entry["method"] == "slotmim" and "objectness" not in entry:
             cmd = [sys.executable, "-m", "learner.vision.objectness", str(args.out / name)]
             subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL)
             objectness = json.loads((args.out / name / "objectness.json").read_text())
@@ -134,9 +158,9 @@ def main(argv: list[str] | None = None) -> None:
     result = {
         "bench": "pretrain_data",
         "steps": args.steps,
+        "kmeans_regions": KMEANS_REGIONS,
         "runs": runs,
-        "random_probe_r2": {t: v["r2"] for t, v in scores["random"].items()},
-        "probe_seconds": round(probe_seconds),
+        "scoring_seconds": round(time.perf_counter() - started),
         "machine": cpu_description(),
         "command": "python -m bench.pretrain_data " + " ".join(argv if argv is not None else sys.argv[1:]),
     }
@@ -145,30 +169,38 @@ def main(argv: list[str] | None = None) -> None:
     print(json.dumps(result))
 
 
+def probe(out: Path, sources: list[str], frames: Path, env: dict) -> dict[str, dict]:
+    """learner.benchmark.probe's results for these encoders, from out/probe.json when it already holds them all."""
+    done = out / "probe.json"
+    if not (done.exists() and set(sources) <= set(json.loads(done.read_text())["results"])):
+        cmd = [sys.executable, "-m", "learner.benchmark.probe", "--encoders", ",".join(sources)]
+        subprocess.run(cmd + ["--frames", str(frames), "--out", str(out)], check=True, env=env)
+    return json.loads(done.read_text())["results"]
+
+
 def table(result: dict) -> str:
-    """Markdown: one row per run, probe R² per target, objectness, wall time."""
+    """Markdown: one row per model, probe R² per target, objectness, training time."""
     lines = [
-        f"Every run {result['steps']} steps of batch 128; probe: FrankaReach ridge test R²; objectness: "
-        "best-prototype Jaccard and active slots per frame on held-out labelled simulator frames.",
+        f"Every study run {result['steps']} steps of batch 128 (the shipped encoders' rows: their own runs). Probe: "
+        "FrankaReach ridge test R². k-means Jaccard: each frame's patch tokens cut into "
+        f"{result['kmeans_regions']} regions by k-means, best-region Jaccard against the simulator's object masks; "
+        "prototype Jaccard and active slots: SlotMIM's own teacher prototypes (untrained model in brackets).",
         "",
-        "| method | data | images | epochs | R² goal | R² goal-hand | R² hand | Jaccard | active slots | minutes |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| model | method | data | images | steps | R² goal | R² goal-hand | R² hand | k-means Jaccard | "
+        "prototype Jaccard | active slots | minutes |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for entry in result["runs"].values():
+    for name, entry in result["runs"].items():
         r2 = entry["probe_r2"]
-        obj = entry.get("objectness", {}).get("trained", {})
-        jac = f"{obj['jaccard']:.3f}" if obj else "-"
-        slots = f"{obj['active_slots']:.1f}" if obj else "-"
+        obj = entry.get("objectness")
+        jac = f"{obj['trained']['jaccard']:.3f} ({obj['untrained']['jaccard']:.3f})" if obj else "-"
+        slots = f"{obj['trained']['active_slots']:.1f} ({obj['untrained']['active_slots']:.1f})" if obj else "-"
         lines.append(
-            f"| {entry['method']} | {entry['data']} | {sum(entry['images'].values())} | {entry['epochs']} | "
-            f"{r2['goal']:.3f} | {r2['goal_minus_hand']:.3f} | {r2['hand']:.3f} | {jac} | {slots} | "
+            f"| {name} | {entry['method']} | {entry['data']} | {sum(entry['images'].values()) or '-'} | "
+            f"{entry['steps'] or '-'} | {r2['goal']:.3f} | {r2['goal_minus_hand']:.3f} | {r2['hand']:.3f} | "
+            f"{entry['kmeans_objectness']['jaccard']:.3f} | {jac} | {slots} | "
             f"{entry['training_time_s'] / 60:.1f} |"
         )
-    rnd = result["random_probe_r2"]
-    lines.append(
-        f"| random init | - | - | - | {rnd['goal']:.3f} | {rnd['goal_minus_hand']:.3f} | {rnd['hand']:.3f} "
-        "| - | - | - |"
-    )
     return "\n".join(lines) + "\n"
 
 

@@ -119,6 +119,20 @@ def test_best_prototype_jaccard():
         best_prototype_jaccard(labels, torch.zeros(1, 7, 7, dtype=torch.long))
 
 
+def test_kmeans_regions_split_tokens_by_direction():
+    from learner.vision.objectness import kmeans_labels
+
+    g = torch.Generator().manual_seed(0)
+    left, right = torch.zeros(8), torch.zeros(8)
+    left[0], right[1] = 1.0, 1.0
+    tokens = torch.cat(
+        [left + 0.05 * torch.randn(10, 8, generator=g), 3 * right + 0.05 * torch.randn(6, 8, generator=g)]
+    )
+    labels = kmeans_labels(tokens, 2, torch.Generator().manual_seed(1))
+    assert len(labels[:10].unique()) == 1 and len(labels[10:].unique()) == 1 and labels[0] != labels[10]
+    assert len(kmeans_labels(tokens, 4, torch.Generator().manual_seed(1)).unique()) == 4  # k regions, none empty
+
+
 def test_block_masks_ratio_range():
     masks = block_masks(200, 8, SlotMIMConfig(), torch.Generator().manual_seed(0))
     frac = masks.float().mean(1)

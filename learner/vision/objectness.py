@@ -9,9 +9,15 @@ simulator frames that training never saw:
 The same SlotMIM architecture, untrained (the run's seed), is scored on the same frames beside it, so the figure
 says how much of the grouping training made rather than how coarse a patch grid is.
 
-    python -m learner.vision.objectness runs/slotmim [--tasks FrankaReach,KukaPick] [--frames 32]
+An encoder without prototypes (an MAE, random init, any load_encoder source) is scored the nearest way: each
+frame's patch tokens are cut into k clusters by k-means, and each cluster stands for a prototype. The same k-means
+runs on a SlotMIM encoder too, so every model of the pre-training data study gets one figure measured alike.
 
-Writes objectness.json and objectness.png (image | ground truth | prototypes, per row) into the run directory.
+    python -m learner.vision.objectness runs/slotmim [--tasks FrankaReach,KukaPick] [--frames 32]
+    python -m learner.vision.objectness default --kmeans 8      # any load_encoder source; prints JSON only
+
+The first writes objectness.json and objectness.png (image | ground truth | prototypes, per row) into the run
+directory.
 """
 
 import argparse
@@ -24,6 +30,7 @@ import torch
 from PIL import Image
 from safetensors.torch import load_file
 
+from learner.vision.encoder import load_encoder
 from learner.vision.image_data import SimFrames
 from learner.vision.preprocess import center_crop_resize, normalize
 from learner.vision.pretrain import config_from_dict, to_images
@@ -83,6 +90,37 @@ def score(labels: torch.Tensor, masks: torch.Tensor) -> dict[str, float]:
     }
 
 
+def kmeans_labels(tokens: torch.Tensor, k: int, gen: torch.Generator, iterations: int = 30) -> torch.Tensor:
+    """tokens (L, D) of one image -> (L,) each token's cluster: spherical k-means (cosine, as SlotMIM's prototype
+    assignment), initialised by k-means++."""
+    x = torch.nn.functional.normalize(tokens.float(), dim=-1)
+    centres = x[torch.randint(len(x), (1,), generator=gen)]
+    while len(centres) < k:  # k-means++: the next centre far from those chosen, with probability ~ distance
+        distance = (1 - x @ centres.T).min(dim=1).values.clamp(min=0)
+        centres = torch.cat([centres, x[torch.multinomial(distance + 1e-12, 1, generator=gen)]])
+    for _ in range(iterations):
+        labels = (x @ centres.T).argmax(dim=1)
+        for c in range(k):
+            members = x[labels == c]
+            if len(members):
+                centres[c] = torch.nn.functional.normalize(members.mean(dim=0), dim=0)
+    return (x @ centres.T).argmax(dim=1)
+
+
+def measure_kmeans(source: str, cfg: ObjectnessConfig, k: int) -> dict:
+    """Objectness of any load_encoder source: each frame's patch tokens cut into k clusters by k-means, which
+    stand for its prototypes. k is the same for every model, so the Jaccard compares where the regions' borders
+    fall, not how many regions a model makes (fewer, larger regions alone raise the best-match Jaccard of the
+    large objects)."""
+    encoder = load_encoder(source, precision="fp32")
+    images, masks = labelled_frames(cfg, encoder.image_size)
+    g = encoder.config.grid_size
+    tokens = torch.from_numpy(encoder.encode_tokens(images.numpy())[:, 1:])  # the patch tokens, CLS dropped
+    gen = torch.Generator().manual_seed(cfg.seed)
+    labels = torch.stack([kmeans_labels(t, k, gen) for t in tokens]).reshape(-1, g, g)
+    return {"encoder": source, "kmeans": k, "frames": len(images), "settings": asdict(cfg), **score(labels, masks)}
+
+
 def save_figure(path: Path, images: torch.Tensor, masks: torch.Tensor, labels: torch.Tensor, rows: int = 8) -> None:
     """Rows of image | ground-truth objects (floor dark) | patches coloured by prototype, frames spread over all
     tasks. images (N, S, S, 3) uint8, masks (N, S, S), labels (N, g, g)."""
@@ -124,7 +162,10 @@ def measure(run: Path, cfg: ObjectnessConfig) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="SlotMIM objectness on simulator frames (learner.vision.objectness)")
-    parser.add_argument("run", type=Path, help="a learner.vision.pretrain --method slotmim run directory")
+    parser.add_argument(
+        "run", help="a learner.vision.pretrain --method slotmim run directory; with --kmeans, a load_encoder source"
+    )
+    parser.add_argument("--kmeans", type=int, default=0, help="score any encoder by k-means of its patch tokens")
     defaults = ObjectnessConfig()
     for f in fields(ObjectnessConfig):
         value = getattr(defaults, f.name)
@@ -134,8 +175,9 @@ def main(argv: list[str] | None = None) -> None:
             default=value,
         )
     args = vars(parser.parse_args(argv))
-    run = args.pop("run")
-    print(json.dumps(measure(run, ObjectnessConfig(**args))))
+    run, k = args.pop("run"), args.pop("kmeans")
+    cfg = ObjectnessConfig(**args)
+    print(json.dumps(measure_kmeans(run, cfg, k) if k else measure(Path(run), cfg)))
 
 
 if __name__ == "__main__":
