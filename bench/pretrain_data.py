@@ -199,7 +199,7 @@ def table(result: dict) -> str:
             f"| {name} | {entry['method']} | {entry['data']} | {sum(entry['images'].values()) or '-'} | "
             f"{entry['steps'] or '-'} | {r2['goal']:.3f} | {r2['goal_minus_hand']:.3f} | {r2['hand']:.3f} | "
             f"{entry['kmeans_objectness']['jaccard']:.3f} | {jac} | {slots} | "
-            f"{entry['training_time_s'] / 60:.1f} |"
+            f"{entry['training_time_s'] / 60:.1f} |".replace("| 0.0 |", "| - |")
         )
     return "\n".join(lines) + "\n"
 

@@ -24,6 +24,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import sim as sim_package  # noqa: E402
+from learner.benchmark.features import encoder_name  # noqa: E402
 from learner.config_cli import add_config_arguments  # noqa: E402
 from learner.metrics import save_figure  # noqa: E402
 from learner.vision.encoder import load_encoder  # noqa: E402
@@ -240,7 +241,7 @@ def plot_predictions(path: Path, results: dict, data: dict, test: np.ndarray) ->
                 ax.scatter(y[:, k], pred[:, k], s=3, alpha=0.4, label=axis)
             lo, hi = y.min(), y.max()
             ax.plot([lo, hi], [lo, hi], "k--", lw=0.8)
-            ax.set_title(f"{name}: {target}\nR2 {results[name][target]['r2']:.3f}", fontsize=9)
+            ax.set_title(f"{encoder_name(name)}: {target}\nR2 {results[name][target]['r2']:.3f}", fontsize=9)
             ax.set_xlabel("true (m)", fontsize=8)
             ax.set_ylabel("predicted (m)", fontsize=8)
     axes[0, 0].legend(fontsize=7)
