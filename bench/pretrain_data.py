@@ -19,9 +19,14 @@ import sys
 import time
 from pathlib import Path
 
+import torch
+
 from bench.machine import cpu_description
+from learner.vision.encoder import load_encoder
 from learner.vision.image_data import ImageFolder
 from learner.vision.loading import PRETRAINED_DIR
+from learner.vision.objectness import ObjectnessConfig, kmeans_objectness, labelled_frames
+from learner.vision.pretrain import PretrainConfig
 
 SIM_SOURCE = "sim"
 """The subfolder of data/images that holds the simulator frames; every other subfolder is a real photo source."""
@@ -69,40 +74,40 @@ def data_sets(images: Path, out: Path) -> dict[str, list[Path]]:
     return sets
 
 
-def epochs_for(folders: list[Path], steps: int, batch: int, holdout: int) -> float:
-    """Epochs whose schedule is `steps` long on these folders (learner.vision.pretrain's steps_per_epoch)."""
+def epochs_for(folders: list[Path], steps: int) -> float:
+    """Epochs whose schedule is `steps` long on these folders at PretrainConfig's batch size and hold-out (as
+    learner.vision.pretrain.train counts steps per epoch)."""
     n = sum(len(ImageFolder(f).paths()) for f in folders)
-    per_epoch = (n - holdout) // batch
+    run = PretrainConfig()
+    batch = run.batch_size
+    per_epoch = (n - run.holdout) // batch
     if per_epoch < 1:
         raise ValueError(f"{n} images in {[str(f) for f in folders]} are fewer than one batch of {batch}")
     return steps / per_epoch
 
 
-def pretrain(run: Path, data: Path, method: str, epochs: float, threads: int) -> float:
-    """Runs (or resumes, or skips when finished) one pre-training; returns its training seconds."""
+def pretrain(run: Path, data: Path, method: str, epochs: float, threads: int) -> dict:
+    """Runs (or resumes, or skips when finished) one pre-training; returns its encoder.json manifest."""
     manifest = run / "encoder.json"
     if manifest.exists() and json.loads(manifest.read_text()).get("finished"):
-        return json.loads(manifest.read_text())["training_time_s"]
-    cmd = [sys.executable, "-m", "learner.vision.pretrain", "--resume", "--out", str(run), "--threads", str(threads)]
-    if not (run / "checkpoint.json").exists():
-        cmd = [sys.executable, "-m", "learner.vision.pretrain", "--data", str(data), "--out", str(run)]
-        cmd += METHOD_FLAGS[method] + [
-            "--epochs",
-            f"{epochs:.6f}",
-            "--warmup-epochs",
-            f"{epochs * WARMUP_FRACTION:.6f}",
-        ]
-        cmd += ["--threads", str(threads), "--checkpoint-every", "50"]
+        return json.loads(manifest.read_text())
+    cmd = [sys.executable, "-m", "learner.vision.pretrain", "--out", str(run), "--threads", str(threads)]
+    if (run / "checkpoint.json").exists():
+        cmd.append("--resume")
+    else:
+        warmup = epochs * WARMUP_FRACTION
+        cmd += ["--data", str(data), *METHOD_FLAGS[method], "--epochs", f"{epochs:.6f}"]
+        cmd += ["--warmup-epochs", f"{warmup:.6f}", "--checkpoint-every", "50"]
     print(f"[pretrain_data] {' '.join(cmd)}", flush=True)
     subprocess.run(cmd, check=True)
-    return json.loads(manifest.read_text())["training_time_s"]
+    return json.loads(manifest.read_text())
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--images", type=Path, default=Path("data/images"))
     parser.add_argument("--out", type=Path, default=Path("runs/pretrain-data"))
-    parser.add_argument("--steps", type=int, default=200, help="every run's step budget (batch 128)")
+    parser.add_argument("--steps", type=int, default=200, help="every run's step budget")
     parser.add_argument("--methods", default="mae,slotmim")
     parser.add_argument("--data", default="sim,real,mix")
     parser.add_argument("--threads", type=int, default=2)
@@ -114,9 +119,7 @@ def main(argv: list[str] | None = None) -> None:
     for method in args.methods.split(","):
         for name in args.data.split(","):
             run = args.out / f"{method}-{name}"
-            epochs = epochs_for(sets[name], args.steps, batch=128, holdout=16)
-            seconds = pretrain(run, args.out / "data" / name, method, epochs, args.threads)
-            manifest = json.loads((run / "encoder.json").read_text())
+            manifest = pretrain(run, args.out / "data" / name, method, epochs_for(sets[name], args.steps), args.threads)
             runs[run.name] = {
                 "method": method,
                 "data": name,
@@ -124,7 +127,7 @@ def main(argv: list[str] | None = None) -> None:
                 "images": manifest["data"]["images_per_source"],
                 "steps": manifest["steps"],
                 "epochs": round(manifest["epochs"], 3),
-                "training_time_s": round(seconds),
+                "training_time_s": round(manifest["training_time_s"]),
                 "final_holdout_loss": manifest["final_holdout_loss"],
             }
 
@@ -142,13 +145,18 @@ def main(argv: list[str] | None = None) -> None:
             runs[name]["objectness"] = {k: manifest["objectness"][k] for k in ("trained", "untrained", "frames")}
 
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+    torch.set_num_threads(args.threads)
     started = time.perf_counter()
     scores = probe(args.out / "probe", [entry["source"] for entry in runs.values()], args.frames, env)
+    frames: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # labelled frames by image size, rendered once
+    objectness_cfg = ObjectnessConfig()
     for name, entry in runs.items():
         entry["probe_r2"] = {t: v["r2"] for t, v in scores[entry["source"]].items()}
-        cmd = [sys.executable, "-m", "learner.vision.objectness", entry["source"], "--kmeans", str(KMEANS_REGIONS)]
-        lines = subprocess.run(cmd, check=True, env=env, capture_output=True, text=True).stdout.splitlines()
-        entry["kmeans_objectness"] = {k: json.loads(lines[-1])[k] for k in ("jaccard", "active_slots", "frames")}
+        encoder = load_encoder(entry["source"], precision="fp32")
+        if encoder.image_size not in frames:
+            frames[encoder.image_size] = labelled_frames(objectness_cfg, encoder.image_size)
+        kmeans = kmeans_objectness(encoder, *frames[encoder.image_size], KMEANS_REGIONS, objectness_cfg.seed)
+        entry["kmeans_objectness"] = {k: kmeans[k] for k in ("jaccard", "active_slots", "frames")}
         if entry["method"] == "slotmim" and "objectness" not in entry:
             cmd = [sys.executable, "-m", "learner.vision.objectness", str(args.out / name)]
             subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL)
@@ -158,6 +166,7 @@ def main(argv: list[str] | None = None) -> None:
     result = {
         "bench": "pretrain_data",
         "steps": args.steps,
+        "batch_size": PretrainConfig().batch_size,
         "kmeans_regions": KMEANS_REGIONS,
         "runs": runs,
         "scoring_seconds": round(time.perf_counter() - started),
@@ -181,8 +190,8 @@ def probe(out: Path, sources: list[str], frames: Path, env: dict) -> dict[str, d
 def table(result: dict) -> str:
     """Markdown: one row per model, probe R² per target, objectness, training time."""
     lines = [
-        f"Every study run {result['steps']} steps of batch 128 (the shipped encoders' rows: their own runs). Probe: "
-        "FrankaReach ridge test R². k-means Jaccard: each frame's patch tokens cut into "
+        f"Every study run {result['steps']} steps of batch {result['batch_size']} (the shipped encoders' rows: their "
+        "own runs). Probe: FrankaReach ridge test R². k-means Jaccard: each frame's patch tokens cut into "
         f"{result['kmeans_regions']} regions by k-means, best-region Jaccard against the simulator's object masks; "
         "prototype Jaccard and active slots: SlotMIM's own teacher prototypes (untrained model in brackets).",
         "",
@@ -195,11 +204,11 @@ def table(result: dict) -> str:
         obj = entry.get("objectness")
         jac = f"{obj['trained']['jaccard']:.3f} ({obj['untrained']['jaccard']:.3f})" if obj else "-"
         slots = f"{obj['trained']['active_slots']:.1f} ({obj['untrained']['active_slots']:.1f})" if obj else "-"
+        minutes = f"{entry['training_time_s'] / 60:.1f}" if entry["training_time_s"] else "-"
         lines.append(
             f"| {name} | {entry['method']} | {entry['data']} | {sum(entry['images'].values()) or '-'} | "
             f"{entry['steps'] or '-'} | {r2['goal']:.3f} | {r2['goal_minus_hand']:.3f} | {r2['hand']:.3f} | "
-            f"{entry['kmeans_objectness']['jaccard']:.3f} | {jac} | {slots} | "
-            f"{entry['training_time_s'] / 60:.1f} |".replace("| 0.0 |", "| - |")
+            f"{entry['kmeans_objectness']['jaccard']:.3f} | {jac} | {slots} | {minutes} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -30,7 +30,7 @@ import torch
 from PIL import Image
 from safetensors.torch import load_file
 
-from learner.vision.encoder import load_encoder
+from learner.vision.encoder import FrozenEncoder, load_encoder
 from learner.vision.image_data import SimFrames
 from learner.vision.preprocess import center_crop_resize, normalize
 from learner.vision.pretrain import config_from_dict, to_images
@@ -107,18 +107,23 @@ def kmeans_labels(tokens: torch.Tensor, k: int, gen: torch.Generator, iterations
     return (x @ centres.T).argmax(dim=1)
 
 
-def measure_kmeans(source: str, cfg: ObjectnessConfig, k: int) -> dict:
-    """Objectness of any load_encoder source: each frame's patch tokens cut into k clusters by k-means, which
-    stand for its prototypes. k is the same for every model, so the Jaccard compares where the regions' borders
-    fall, not how many regions a model makes (fewer, larger regions alone raise the best-match Jaccard of the
-    large objects)."""
-    encoder = load_encoder(source, precision="fp32")
-    images, masks = labelled_frames(cfg, encoder.image_size)
+def kmeans_objectness(encoder: FrozenEncoder, images: torch.Tensor, masks: torch.Tensor, k: int, seed: int) -> dict:
+    """Objectness of any encoder: each frame's patch tokens cut into k clusters by k-means, which stand for its
+    prototypes. k is the same for every model, so the Jaccard compares where the regions' borders fall, not how
+    many regions a model makes (fewer, larger regions alone raise the best-match Jaccard of the large objects).
+    images (N, S, S, 3) uint8 and masks (N, S, S) as labelled_frames gives them."""
     g = encoder.config.grid_size
     tokens = torch.from_numpy(encoder.encode_tokens(images.numpy())[:, 1:])  # the patch tokens, CLS dropped
-    gen = torch.Generator().manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(seed)
     labels = torch.stack([kmeans_labels(t, k, gen) for t in tokens]).reshape(-1, g, g)
-    return {"encoder": source, "kmeans": k, "frames": len(images), "settings": asdict(cfg), **score(labels, masks)}
+    return {"kmeans": k, "frames": len(images), **score(labels, masks)}
+
+
+def measure_kmeans(source: str, cfg: ObjectnessConfig, k: int) -> dict:
+    """kmeans_objectness of a load_encoder source on cfg's frames."""
+    encoder = load_encoder(source, precision="fp32")
+    images, masks = labelled_frames(cfg, encoder.image_size)
+    return {"encoder": source, "settings": asdict(cfg), **kmeans_objectness(encoder, images, masks, k, cfg.seed)}
 
 
 def save_figure(path: Path, images: torch.Tensor, masks: torch.Tensor, labels: torch.Tensor, rows: int = 8) -> None:
